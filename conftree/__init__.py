@@ -197,12 +197,15 @@ def _check_meta(meta: Any, value: Any, key: str) -> None:
     lo, hi = meta.get("lo"), meta.get("hi")
     if lo is None and hi is None:
         return
-    items = value if isinstance(value, (list, tuple)) else [value]
-    for v in items:
+    if isinstance(value, (list, tuple)):
+        items = [(f"{key}[{i}]", v) for i, v in enumerate(value)]
+    else:
+        items = [(key, value)]
+    for name, v in items:
         if v is None:
             continue
         if lo is not None and (v <= lo if meta.get("lo_open") else v < lo):
             op = ">" if meta.get("lo_open") else ">="
-            raise ConfigError(f"{key}: must be {op} {lo}, got {v!r}")
+            raise ConfigError(f"{name}: must be {op} {lo}, got {v!r}")
         if hi is not None and v > hi:
-            raise ConfigError(f"{key}: must be <= {hi}, got {v!r}")
+            raise ConfigError(f"{name}: must be <= {hi}, got {v!r}")

@@ -1,0 +1,32 @@
+# The two commands of the README's quick start: `make demo` and `make test`.
+# Each sets up .venv from the project's own files (idempotent) and runs its job.
+PYTHON ?= python3
+VENV   := .venv
+PIP    := $(VENV)/bin/pip -q --disable-pip-version-check
+
+.PHONY: demo test setup setup-dev clean
+
+demo: $(VENV)/.runtime
+	$(VENV)/bin/rtc demo
+
+test: $(VENV)/.dev
+	$(VENV)/bin/python -m pytest -q
+
+setup: $(VENV)/.runtime
+setup-dev: $(VENV)/.dev
+
+$(VENV)/bin/python:
+	$(PYTHON) -m venv $(VENV)
+
+# Runtime: numpy, onnxruntime, posix-ipc, pyzmq, msgpack, plus matplotlib for the demo's figures.
+$(VENV)/.runtime: pyproject.toml | $(VENV)/bin/python
+	$(PIP) install -e '.[plot]'
+	touch $@
+
+# Development: adds torch 2.13.0 (CPU) and onnx for training/export, pytest, hcipy and scipy for the tests.
+$(VENV)/.dev: pyproject.toml | $(VENV)/bin/python
+	$(PIP) install -e '.[plot,train,test]'
+	touch $@ $(VENV)/.runtime
+
+clean:
+	rm -rf $(VENV) build *.egg-info
