@@ -1,0 +1,59 @@
+"""Reconstruction engines: preprocessing kernel, the Engine interface, ONNX Runtime and linear backends.
+
+Layout (runtime path; nothing here imports torch or onnx, and importing does nothing):
+
+- ``errors``         EngineError and its subclasses
+- ``preprocess``     PreprocessParams, Preprocessor (raw frame -> (4, P, P) float32)
+- ``metadata``       ModelMetadata (inside .onnx metadata_props / .npz JSON)
+- ``engine``         Engine protocol, load_engine
+- ``onnx_engine``    OnnxEngine (TensorRT -> CUDA -> CPU, IO binding, measured precision)
+- ``linear_engine``  LinearEngine, save_linear
+- ``conformance``    check_engine(maker)
+- ``bench``          ``rtc bench engine``
+- ``training/``      torch side: model, loss, data chunks, trainer, export (imported explicitly, never from here)
+
+``OnnxEngine`` is loaded lazily (PEP 562) so that ``import engines`` does not import onnxruntime either.
+"""
+
+from __future__ import annotations
+
+from engines.conformance import check_engine
+from engines.engine import Engine, load_engine
+from engines.errors import (
+    EngineError,
+    InputShapeError,
+    LowFluxError,
+    MetadataError,
+    ModelFileError,
+    ProviderError,
+)
+from engines.linear_engine import LinearEngine, save_linear
+from engines.metadata import ModelMetadata
+from engines.preprocess import PreprocessParams, Preprocessor, normalise_reference
+
+__all__ = [
+    "Engine",
+    "EngineError",
+    "InputShapeError",
+    "LinearEngine",
+    "LowFluxError",
+    "MetadataError",
+    "ModelFileError",
+    "ModelMetadata",
+    "OnnxEngine",
+    "PreprocessParams",
+    "Preprocessor",
+    "ProviderError",
+    "check_engine",
+    "load_engine",
+    "normalise_reference",
+    "save_linear",
+]
+
+
+def __getattr__(name: str):
+    if name == "OnnxEngine":
+        from engines.onnx_engine import OnnxEngine
+
+        return OnnxEngine
+    raise AttributeError(f"module 'engines' has no attribute {name!r}")

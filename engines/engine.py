@@ -1,0 +1,98 @@
+"""The one engine interface and the loader: model file -> object with ``run(x, out) -> modes``.
+
+Where it sits: after the preprocessing kernel, before the controller. Both backends, :class:`OnnxEngine` (the CNN
+on ONNX Runtime) and :class:`LinearEngine` (a control-matrix MVM in numpy), satisfy :class:`Engine`, checked by the
+conformance suite :func:`engines.conformance.check_engine`. Nothing here imports torch or onnx.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from engines.errors import ModelFileError
+from engines.metadata import ModelMetadata
+
+__all__ = ["Engine", "load_engine"]
+
+
+@runtime_checkable
+class Engine(Protocol):
+    """A reconstructor: preprocessed WFS frame (4, P, P) float32 -> modal coefficients (n_modes,) float32 nm.
+
+    Attributes
+    ----------
+    input_shape : (4, P, P)
+    n_modes : int
+    provider : str
+        Where it runs: ``"CPUExecutionProvider"``, ``"CUDAExecutionProvider"``, ``"TensorrtExecutionProvider"`` or
+        ``"numpy"``.
+    precision_executed : str
+        The arithmetic actually used, e.g. ``"fp32"``, ``"fp16"``, ``"fp32 (fp16 model upcast by CPU EP)"``.
+    metadata : ModelMetadata
+    """
+
+    input_shape: tuple[int, int, int]
+    n_modes: int
+    provider: str
+    precision_executed: str
+    metadata: ModelMetadata
+
+    def run(self, x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """Reconstruct one frame; pass ``out`` ((n_modes,) float32) in the hot path to avoid an allocation.
+
+        Raises
+        ------
+        InputShapeError
+            ``x`` is not float32 of ``input_shape`` (a leading batch axis of 1 is accepted) or ``out`` is wrong.
+        """
+        ...
+
+
+def load_engine(path: str | Path, provider: str = "auto", precision: str = "auto", **options) -> Engine:
+    """Open a reconstructor file (``.onnx`` -> OnnxEngine, ``.npz`` -> LinearEngine) or an export directory.
+
+    Parameters
+    ----------
+    path : str or Path
+        A model file, or a directory written by ``rtc export`` holding ``model_fp32.onnx`` / ``model_fp16.onnx``
+        (/ ``model_int8.onnx``); ``precision`` then chooses the file ("auto": fp16 on CUDA/TensorRT, fp32 on CPU,
+        because the CPU provider executes FP16 models in FP32 anyway).
+    provider : str
+        "auto" (TensorRT -> CUDA -> CPU), "tensorrt", "cuda", "cpu" or a full ORT provider name.
+    precision : str
+        "auto", "fp32", "fp16" or "int8".
+    **options
+        Passed to the engine (``threads``, ``warmup``, ``spin`` for OnnxEngine).
+
+    Raises
+    ------
+    ModelFileError
+        No such file, or an unknown suffix.
+    MetadataError, ProviderError, EngineError
+        From the engine constructors.
+    """
+    from engines.linear_engine import LinearEngine
+    from engines.onnx_engine import OnnxEngine, resolve_provider
+
+    path = Path(path)
+    if path.is_dir():
+        provider_name = resolve_provider(provider)
+        prec = precision
+        if prec == "auto":
+            prec = "fp32" if provider_name == "CPUExecutionProvider" else "fp16"
+        candidate = path / f"model_{prec}.onnx"
+        if not candidate.exists():
+            found = ", ".join(sorted(p.name for p in path.glob("*.onnx"))) or "none"
+            raise ModelFileError(f"{path}: no model_{prec}.onnx in this export directory (found: {found}); "
+                                 "pass the file itself or another precision")
+        return OnnxEngine(candidate, provider=provider, precision=prec, **options)
+    if not path.exists():
+        raise ModelFileError(f"{path}: no such model file")
+    if path.suffix == ".onnx":
+        return OnnxEngine(path, provider=provider, precision=precision, **options)
+    if path.suffix == ".npz":
+        return LinearEngine(path, **options)
+    raise ModelFileError(f"{path}: unknown model type {path.suffix!r}; expected .onnx (CNN) or .npz (linear)")

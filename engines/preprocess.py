@@ -1,0 +1,281 @@
+"""The preprocessing kernel: raw WFS camera frame -> engine input (4, P, P) float32.
+
+Where it sits: camera stream ``camwfs`` (2P, 2P) -> :class:`Preprocessor` -> engine (CNN or linear) -> modes.
+The daemon runs :meth:`Preprocessor.run` once per frame; the training-data generator runs
+:meth:`Preprocessor.run_batch`, which calls the very same kernel frame by frame, so the network is trained on
+exactly what the loop will feed it (pwfs-and-cnn.md §7.5).
+
+The math, per frame (MagAO-X ``nnReconstructor`` conventions, pwfs-and-cnn.md §1.2-1.3)::
+
+    d    = raw - dark                                   (dark optional)
+    flux = sum(d[mask])                                 (valid-pixel mask, 2-D)
+    out[c] = crop_c(d / flux - reference) * image_norm  for c = (y1,x1), (y1,x2), (y2,x1), (y2,x2)
+    out[:, :border, :] = out[:, -border:, :] = out[:, :, :border] = out[:, :, -border:] = 0
+
+``reference`` is itself a normalised frame (``normalise_reference``), so a frame equal to the reference gives a
+zero input. A flux at or below ``min_flux`` (or not finite) raises :class:`~engines.errors.LowFluxError` and leaves
+``out`` untouched: the daemon skips that frame (holds the DM) and opens the loop if it persists.
+"""
+
+from __future__ import annotations
+
+import base64
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from engines.errors import InputShapeError, LowFluxError
+
+__all__ = ["PreprocessParams", "Preprocessor", "normalise_reference"]
+
+
+def _b64(a: np.ndarray) -> dict:
+    a = np.ascontiguousarray(a)
+    return {"dtype": str(a.dtype), "shape": list(a.shape), "b64": base64.b64encode(a.tobytes()).decode("ascii")}
+
+
+def _unb64(d: dict) -> np.ndarray:
+    raw = base64.b64decode(d["b64"])
+    return np.frombuffer(raw, dtype=np.dtype(d["dtype"])).reshape(d["shape"]).copy()
+
+
+def normalise_reference(frame: np.ndarray, mask: np.ndarray | None = None, dark: np.ndarray | None = None) -> np.ndarray:
+    """Turn a flat-wavefront frame into the normalised reference ``(frame - dark) / sum_mask(frame - dark)``.
+
+    Parameters
+    ----------
+    frame : (H, W) array
+        Reference frame (ADU, photo-electrons or photons: only ratios matter).
+    mask, dark : (H, W) arrays, optional
+        Valid-pixel mask for the flux sum (default: every pixel) and dark frame (same units as ``frame``).
+
+    Returns
+    -------
+    (H, W) float32
+    """
+    d = np.asarray(frame, dtype=np.float64)
+    if dark is not None:
+        d = d - np.asarray(dark, dtype=np.float64)
+    flux = d[mask.astype(bool)].sum() if mask is not None else d.sum()
+    if not np.isfinite(flux) or flux <= 0:
+        raise LowFluxError(f"reference frame has no flux ({flux}); record it with the source on", float(flux))
+    return (d / flux).astype(np.float32)
+
+
+@dataclass(frozen=True, eq=False)
+class PreprocessParams:
+    """Constants of the preprocessing kernel; they travel inside every model file's metadata.
+
+    Parameters
+    ----------
+    frame_shape : (H, W)
+        Raw camera frame shape, pixels; (2P, 2P) for our simulator.
+    pupil_box : int
+        P, the side of each square pupil crop in pixels (24 small, 64 MagAO-X).
+    reference : (H, W) float32
+        Normalised reference frame (see :func:`normalise_reference`), dimensionless.
+    image_norm : float
+        Scale applied after reference subtraction so the training-set input std is about 1 (``imageNorm``).
+    quadrant_origins : four (y, x), optional
+        Top-left corner of each crop in channel order (y1,x1), (y1,x2), (y2,x1), (y2,x2); default the four
+        quadrants of the frame.
+    border : int
+        Width of the zero frame inside each crop, pixels (MagAO-X ``zeroPad`` = 2).
+    dark : (H, W) float32, optional
+        Dark frame subtracted first (raw units).
+    mask : (H, W) bool, optional
+        Valid pixels for the flux sum; default every pixel of the frame.
+    min_flux : float
+        Flux (raw units, after dark) at or below which a frame raises LowFluxError.
+    """
+
+    frame_shape: tuple[int, int]
+    pupil_box: int
+    reference: np.ndarray
+    image_norm: float = 1.0
+    quadrant_origins: tuple[tuple[int, int], ...] | None = None
+    border: int = 2
+    dark: np.ndarray | None = None
+    mask: np.ndarray | None = None
+    min_flux: float = 0.0
+    _origins: tuple[tuple[int, int], ...] = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        h, w = (int(v) for v in self.frame_shape)
+        p = int(self.pupil_box)
+        object.__setattr__(self, "frame_shape", (h, w))
+        object.__setattr__(self, "pupil_box", p)
+        origins = self.quadrant_origins or ((0, 0), (0, w - p), (h - p, 0), (h - p, w - p))
+        origins = tuple((int(y), int(x)) for y, x in origins)
+        if len(origins) != 4:
+            raise InputShapeError(f"quadrant_origins: need 4 (y, x) corners, got {len(origins)}")
+        for y, x in origins:
+            if not (0 <= y <= h - p and 0 <= x <= w - p):
+                raise InputShapeError(f"quadrant_origins: crop at ({y}, {x}) of size {p} leaves the {h}x{w} frame")
+        if not 0 <= self.border < p // 2:
+            raise InputShapeError(f"border: must be in [0, {p // 2}), got {self.border}")
+        object.__setattr__(self, "_origins", origins)
+        for name in ("reference", "dark", "mask"):
+            a = getattr(self, name)
+            if a is None:
+                continue
+            a = np.ascontiguousarray(a, dtype=bool if name == "mask" else np.float32)
+            if a.shape != (h, w):
+                raise InputShapeError(f"{name}: shape {a.shape} != frame_shape {(h, w)}; record it on this camera")
+            a.flags.writeable = False
+            object.__setattr__(self, name, a)
+        if self.reference is None:
+            raise InputShapeError("reference: required (a normalised flat-wavefront frame)")
+
+    @property
+    def origins(self) -> tuple[tuple[int, int], ...]:
+        """The four crop corners actually used, (y, x) in channel order."""
+        return self._origins
+
+    @property
+    def input_shape(self) -> tuple[int, int, int]:
+        """Engine input shape (4, P, P)."""
+        return (4, self.pupil_box, self.pupil_box)
+
+    def to_dict(self) -> dict:
+        """JSON-ready form (arrays as base64 float32/bool), as stored in model metadata."""
+        return {
+            "frame_shape": list(self.frame_shape),
+            "pupil_box": self.pupil_box,
+            "quadrant_origins": [list(o) for o in self.origins],
+            "border": self.border,
+            "image_norm": float(self.image_norm),
+            "min_flux": float(self.min_flux),
+            "reference": _b64(self.reference),
+            "dark": None if self.dark is None else _b64(self.dark),
+            "mask": None if self.mask is None else _b64(self.mask),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> PreprocessParams:
+        """Inverse of :meth:`to_dict`; raises KeyError/ValueError on a malformed dict (callers wrap it)."""
+        return cls(
+            frame_shape=tuple(d["frame_shape"]),
+            pupil_box=d["pupil_box"],
+            reference=_unb64(d["reference"]),
+            image_norm=d["image_norm"],
+            quadrant_origins=tuple(tuple(o) for o in d["quadrant_origins"]),
+            border=d["border"],
+            dark=None if d.get("dark") is None else _unb64(d["dark"]),
+            mask=None if d.get("mask") is None else _unb64(d["mask"]),
+            min_flux=d.get("min_flux", 0.0),
+        )
+
+    def replace(self, **changes) -> PreprocessParams:
+        """Copy with some fields changed (e.g. a fresh dark or reference from the daemon's config)."""
+        kw = {k: getattr(self, k) for k in ("frame_shape", "pupil_box", "reference", "image_norm",
+                                            "quadrant_origins", "border", "dark", "mask", "min_flux")}
+        kw.update(changes)
+        return PreprocessParams(**kw)
+
+
+class Preprocessor:
+    """Allocation-free per-frame kernel built from :class:`PreprocessParams`.
+
+    Parameters
+    ----------
+    params : PreprocessParams
+    """
+
+    def __init__(self, params: PreprocessParams) -> None:
+        self.params = params
+        p, b = params.pupil_box, params.border
+        self._work = np.empty(params.frame_shape, np.float32)
+        self._maskf = None if params.mask is None else params.mask.astype(np.float32).ravel()
+        # reference crops pre-scaled by image_norm, border already zero: one subtract per channel per frame
+        ref = np.zeros((4, p, p), np.float32)
+        for c, (y, x) in enumerate(params.origins):
+            ref[c] = params.reference[y:y + p, x:x + p] * np.float32(params.image_norm)
+        self._ref = ref
+        self._slices = [(slice(y, y + p), slice(x, x + p)) for y, x in params.origins]
+        self._inner = (slice(b, p - b), slice(b, p - b))
+
+    @property
+    def input_shape(self) -> tuple[int, int, int]:
+        """Output shape (4, P, P)."""
+        return self.params.input_shape
+
+    def run(self, raw: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """Preprocess one raw frame into ``out`` (no allocation).
+
+        Parameters
+        ----------
+        raw : (H, W) array, any real dtype
+            Raw camera frame (ADU or photo-electrons).
+        out : (4, P, P) float32, C-contiguous
+            Destination; written completely (border included).
+
+        Returns
+        -------
+        out
+
+        Raises
+        ------
+        InputShapeError
+            ``raw`` or ``out`` has the wrong shape / dtype.
+        LowFluxError
+            Flux over the mask <= ``min_flux`` or not finite; ``out`` untouched.
+        """
+        prm = self.params
+        if raw.shape != prm.frame_shape:
+            raise InputShapeError(f"raw frame shape {raw.shape} != {prm.frame_shape} (camera ROI changed?)")
+        if out.shape != self._ref.shape or out.dtype != np.float32:
+            raise InputShapeError(f"out must be float32 {self._ref.shape}, got {out.dtype} {out.shape}")
+        work = self._work
+        if prm.dark is None:
+            np.copyto(work, raw, casting="unsafe")
+        else:
+            np.subtract(raw, prm.dark, out=work, casting="unsafe")
+        flux = float(np.dot(work.ravel(), self._maskf)) if self._maskf is not None else float(work.sum())
+        if not (flux > prm.min_flux) or flux != flux or flux == float("inf"):
+            raise LowFluxError(f"frame flux {flux:.4g} <= min_flux {prm.min_flux:.4g} (source lost or shutter "
+                               "closed?); frame skipped", flux)
+        scale = np.float32(prm.image_norm / flux)
+        iy, ix = self._inner
+        for c, (sy, sx) in enumerate(self._slices):
+            o = out[c]
+            np.multiply(work[sy, sx][iy, ix], scale, out=o[iy, ix])
+            np.subtract(o[iy, ix], self._ref[c][iy, ix], out=o[iy, ix])
+        b = prm.border
+        if b:
+            out[:, :b, :] = 0.0
+            out[:, -b:, :] = 0.0
+            out[:, :, :b] = 0.0
+            out[:, :, -b:] = 0.0
+        return out
+
+    def run_batch(self, raw: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """Preprocess a stack of frames with the same kernel as :meth:`run` (for training data).
+
+        Parameters
+        ----------
+        raw : (N, H, W) array
+        out : (N, 4, P, P) float32, optional
+
+        Returns
+        -------
+        (N, 4, P, P) float32
+
+        Raises
+        ------
+        LowFluxError
+            On the first frame without flux; the message gives its index.
+        """
+        raw = np.asarray(raw)
+        if raw.ndim != 3:
+            raise InputShapeError(f"run_batch expects (N, H, W) frames, got shape {raw.shape}")
+        if out is None:
+            out = np.empty((raw.shape[0], *self._ref.shape), np.float32)
+        elif out.shape != (raw.shape[0], *self._ref.shape) or out.dtype != np.float32:
+            raise InputShapeError(f"out must be float32 {(raw.shape[0], *self._ref.shape)}, got {out.dtype} {out.shape}")
+        for i in range(raw.shape[0]):
+            try:
+                self.run(raw[i], out[i])
+            except LowFluxError as exc:
+                raise LowFluxError(f"frame {i}: {exc}", exc.flux) from None
+        return out
