@@ -1,0 +1,323 @@
+"""``rtc bench loop``: end-to-end latency of the daemon, WFS frame post -> DM command post, per stage.
+
+Where it sits: measures :class:`rtc.loop.RtcLoop` exactly as ``rtc run`` drives it (control/telemetry thread
+running, real-time settings applied where permitted), fed by a synthetic camera process (``spawn``) that posts
+(2P, 2P) frames at a fixed cadence on its own CPU. Cases: {1 kHz, 2 kHz} x {CNN, linear}, small config
+(P = 24, 140 modes, 14x14 DM). Latency = DM ``writetime`` - camera frame ``writetime`` on the stream clock, taken
+from the loop's own stage ring (``total``); overhead = total - inference, per frame.
+
+The CNN is the shipped small model when one is found under ``engines/models/`` (or ``--model``), else a
+representative untrained ONNX of the small size built with ``engines.training`` (needs torch; said in the
+output). matplotlib is imported only to draw the histogram.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import platform
+import queue
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["main", "run_case"]
+
+ROOT = Path(__file__).resolve().parents[1]
+SMALL = {"p": 24, "n_modes": 140, "n_act": 14}
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="rtc bench loop", description="End-to-end WFS frame -> DM command latency of the control daemon.",
+        epilog="environment: MILK_SHM_DIR is replaced by a private temporary directory for the benchmark.")
+    p.add_argument("--frames", type=int, default=100_000, help="measured frames per case (default 100000)")
+    p.add_argument("--warmup", type=int, default=1000, help="frames discarded at the start of each case")
+    p.add_argument("--rates", default="1000,2000", help="camera cadences, Hz (default 1000,2000)")
+    p.add_argument("--engines", default="cnn,linear", help="engines to run (default cnn,linear)")
+    p.add_argument("--model", help="CNN ONNX file or export directory (default: shipped small model)")
+    p.add_argument("--json", type=Path, help="write the results (one object per case) to this file")
+    p.add_argument("--png", type=Path, help="histogram PNG (default: next to --json, else out/bench_loop.png)")
+    p.add_argument("--loop-cpu", type=int, default=None, help="CPU for the loop thread (default: the last)")
+    p.add_argument("--writer-cpu", type=int, default=None, help="CPU for the camera writer (default: the first)")
+    p.add_argument("--fifo", type=int, default=0, help="SCHED_FIFO priority for the loop (default 0: off)")
+    return p
+
+
+def _camera_writer(shm_dir: str, name: str, shape: tuple, rate_hz: float, n_frames: int, cpu: int | None,
+                   fifo: int, ready, start, result) -> None:
+    """Child process: create the camera stream and post ``n_frames`` on an absolute schedule."""
+    os.environ["MILK_SHM_DIR"] = shm_dir
+    if cpu is not None:
+        try:
+            os.sched_setaffinity(0, {cpu})
+        except OSError:
+            pass
+        if fifo:  # only when pinned apart from the loop: a spinning FIFO writer must not share its CPU
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo))
+            except OSError:
+                pass
+    from rtc.synthetic import pupil_frame
+    from streams import Stream
+
+    rng = np.random.default_rng(0)
+    base = pupil_frame(shape[0] // 2)
+    frames = [np.clip(base * (1 + 0.05 * rng.standard_normal(shape)), 0, None).astype(np.float32)
+              for _ in range(32)]
+    s = Stream.create(name, shape, np.float32)
+    ready.set()
+    start.wait(60)
+    period = int(round(1e9 / rate_hz))
+    t0 = time.monotonic_ns() + 20_000_000
+    late = 0
+    for k in range(n_frames):
+        target = t0 + k * period
+        while True:
+            dt = target - time.monotonic_ns()
+            if dt <= 0:
+                break
+            if dt > 300_000:
+                time.sleep((dt - 250_000) / 1e9)  # sleep most of the way, spin the last 250 µs
+        if -dt > period:
+            late += 1
+        s.write(frames[k & 31])
+    result.put({"late_posts": late})
+    time.sleep(0.5)
+    s.close()
+
+
+def _find_model(arg: str | None) -> tuple[Path | None, str]:
+    if arg:
+        return Path(arg), "given"
+    models = ROOT / "engines" / "models"
+    if models.is_dir():
+        for pattern in ("*small*.onnx", "*small*/model_fp32.onnx", "*.onnx", "*/model_fp32.onnx"):
+            found = sorted(models.glob(pattern))
+            if found:
+                return found[0], "shipped"
+    return None, ""
+
+
+def _representative_cnn(directory: Path, kit) -> Path:
+    """Untrained CNN of the small size (engines.training defaults), exported to ONNX fp32."""
+    import torch  # only here: the benchmark's fallback when no model is shipped
+
+    from engines import LinearEngine
+    from engines.training.export import export_onnx
+    from engines.training.model import CnnReconstructor, default_valid_mask
+
+    torch.manual_seed(0)
+    lin = LinearEngine(kit.engine_path)
+    shape = lin.input_shape
+    mask = default_valid_mask(shape)
+    R = lin.control_matrix[:, mask.ravel()]
+    model = CnnReconstructor(shape, R, mask)
+    report = export_onnx(model, lin.metadata, directory / "cnn", fp16=False)
+    return Path(report["files"]["fp32"])
+
+
+def run_case(rate_hz: float, engine_name: str, engine_path: Path, kit, frames: int, warmup: int,
+             loop_cpu: int | None, writer_cpu: int | None, fifo: int, workdir: Path) -> dict:
+    """Run one case and return its result row (µs)."""
+    import conftree
+    from rtc.config import LoopConfig
+    from rtc.loop import RtcLoop
+    from rtc.rtsettings import apply_realtime, gc_on
+    from rtc.server import ControlServer
+
+    shm = workdir / f"shm_{engine_name}_{int(rate_hz)}"
+    shm.mkdir()
+    os.environ["MILK_SHM_DIR"] = str(shm)
+    cfg = conftree.from_dict(LoopConfig, {
+        "name": "bench", "input": {"stream": "bcam", "trigger_timeout_s": 1.0, "open_timeout_s": 30.0},
+        "engine": {"path": str(engine_path), "provider": "cpu", "threads": 1},
+        "controller": {"gain": 0.1, "leak": 0.01, "limit_nm": 1e5, "loop_on_at_start": True},
+        "dm": {"m2c": str(kit.m2c_path), "prefix": "bdm"},
+        "safety": {"enabled": False},
+        "control": {"endpoint": f"ipc://{workdir}/ctl_{engine_name}_{int(rate_hz)}",
+                    "telemetry_endpoint": f"ipc://{workdir}/tel_{engine_name}_{int(rate_hz)}",
+                    "telemetry_hz": 5.0, "stats_ring": frames},
+        "realtime": {"cpus": [] if loop_cpu is None else [loop_cpu], "sched_fifo_priority": fifo,
+                     "gc_freeze": True},
+    })
+    ctx = mp.get_context("spawn")
+    ready, start, result = ctx.Event(), ctx.Event(), ctx.Queue()
+    total = frames + warmup
+    writer = ctx.Process(target=_camera_writer, args=(str(shm), "bcam", kit.frame_shape, rate_hz, total,
+                                                      writer_cpu, fifo if writer_cpu != loop_cpu else 0,
+                                                      ready, start, result), daemon=True)
+    writer.start()
+    if not ready.wait(60):
+        writer.kill()
+        raise RuntimeError("camera writer did not start")
+    loop = RtcLoop(cfg)
+    loop.open_streams()
+    server = ControlServer(loop, cfg.control.endpoint, cfg.control.telemetry_endpoint)
+    server.start()
+    apply_realtime(cfg.realtime)
+    state = {"missed0": 0, "reset": False}
+    step = max(1, frames // 10)
+
+    def boundary() -> None:
+        t = loop.timer
+        if not state["reset"] and t.frames >= warmup:
+            state["missed0"] = loop.reader.missed_frames
+            t.reset()
+            state["reset"] = True
+            return
+        if state["reset"]:
+            if t.frames and t.frames % step == 0:
+                print(f"  {engine_name} @ {rate_hz:g} Hz: {t.frames}/{frames} frames", file=sys.stderr, flush=True)
+            seen = t.frames + loop.reader.missed_frames - state["missed0"]
+            if seen >= frames or t.timeouts:
+                loop.stop_requested = True
+        elif t.timeouts and not writer.is_alive():
+            loop.stop_requested = True
+
+    start.set()
+    try:
+        loop.run(on_boundary=boundary)
+    finally:
+        gc_on()
+        server.stop()
+        try:
+            late = result.get(timeout=10)["late_posts"]
+        except queue.Empty:
+            late = -1
+        writer.join(10)
+        missed = loop.reader.missed_frames - state["missed0"]
+        loop.shutdown()
+    t = loop.timer
+    tot = t.window("total")
+    overhead = tot - t.window("inference")
+    st = t.statistics()
+    row = {
+        "case": f"{engine_name}@{rate_hz:g}Hz", "rate_hz": rate_hz, "engine": engine_name,
+        "median_us": st.stages["total"].median_us, "p99_us": st.stages["total"].p99_us,
+        "p999_us": st.stages["total"].p999_us, "max_us": st.stages["total"].max_us,
+        "missed_frames": int(missed), "frames": int(t.frames),
+        "overhead_median_us": float(np.median(overhead) / 1e3) if overhead.size else 0.0,
+        "overhead_p99_us": float(np.percentile(overhead, 99) / 1e3) if overhead.size else 0.0,
+        "stages": {k: v.as_dict() for k, v in st.stages.items()},
+        "writer_late_posts": late, "provider": getattr(loop.engine, "provider", "?"),
+        "model": str(engine_path),
+    }
+    row["_total_us"] = tot / 1e3
+    return row
+
+
+def _machine() -> str:
+    cpu = platform.processor() or "?"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{cpu}, {os.cpu_count()} CPUs, {platform.system()} {platform.release()}"
+
+
+def _versions() -> str:
+    import onnxruntime
+
+    return f"python {platform.python_version()}, numpy {np.__version__}, onnxruntime {onnxruntime.__version__}"
+
+
+def _histogram(rows: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(rows), figsize=(4.5 * len(rows), 3.5), squeeze=False)
+    for ax, r in zip(axes[0], rows):
+        v = r["_total_us"]
+        ax.hist(v, bins=np.linspace(0, max(float(np.percentile(v, 99.99)), 1.0) * 1.1, 120), log=True)
+        for q, ls in ((r["median_us"], "-"), (r["p99_us"], "--"), (r["p999_us"], ":")):
+            ax.axvline(q, color="k", ls=ls, lw=0.8)
+        ax.set_title(f"{r['case']} ({r['frames']} frames)")
+        ax.set_xlabel("WFS frame -> DM post (µs)")
+    axes[0][0].set_ylabel("frames")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _build_parser().parse_args(argv)
+    from rtc.synthetic import make_kit
+
+    rates = [float(r) for r in args.rates.split(",") if r]
+    names = [e.strip() for e in args.engines.split(",") if e.strip()]
+    bad = [n for n in names if n not in ("cnn", "linear")]
+    if bad or args.frames < 1:
+        print(f"rtc bench loop: unknown engine {bad} (choose cnn, linear) or frames < 1", file=sys.stderr)
+        return 2
+    ncpu = len(os.sched_getaffinity(0))
+    cpus = sorted(os.sched_getaffinity(0))
+    loop_cpu = args.loop_cpu if args.loop_cpu is not None else (cpus[-1] if ncpu > 1 else None)
+    writer_cpu = args.writer_cpu if args.writer_cpu is not None else (cpus[0] if ncpu > 1 else None)
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="rtc_bench_loop_") as tmp:
+        work = Path(tmp)
+        model, origin = _find_model(args.model)
+        kit_kw = dict(SMALL)
+        if model is not None:
+            from engines import load_engine
+
+            e = load_engine(model, provider="cpu")
+            kit_kw = {"p": e.input_shape[1], "n_modes": e.n_modes, "n_act": SMALL["n_act"]}
+        kit = make_kit(work / "kit", **kit_kw)
+        paths = {"linear": kit.engine_path}
+        if "cnn" in names:
+            if model is None:
+                try:
+                    model, origin = _representative_cnn(work, kit), "representative (untrained, small size)"
+                except ImportError as exc:
+                    print(f"rtc bench loop: no shipped CNN and cannot build one ({exc}); skipping cnn",
+                          file=sys.stderr)
+                    names = [n for n in names if n != "cnn"]
+            paths["cnn"] = model
+        print(f"machine: {_machine()}\nversions: {_versions()}\nsettings: P={kit_kw['p']} n_modes="
+              f"{kit_kw['n_modes']} n_act={kit_kw['n_act']}, {args.frames} frames (+{args.warmup} warm-up) per "
+              f"case, loop CPU {loop_cpu}, writer CPU {writer_cpu}, SCHED_FIFO {args.fifo or 'off'}, "
+              f"ORT threads 1, CNN: {paths.get('cnn', '-')} ({origin or '-'})", flush=True)
+        for rate in rates:
+            for name in names:
+                print(f"running {name} @ {rate:g} Hz ...", file=sys.stderr, flush=True)
+                rows.append(run_case(rate, name, paths[name], kit, args.frames, args.warmup, loop_cpu,
+                                     writer_cpu, args.fifo, work))
+    hdr = (f"{'case':<18}{'frames':>8}{'missed':>8}{'median':>9}{'p99':>9}{'p99.9':>9}{'max':>9}"
+           f"{'infer':>9}{'overhead':>10}{'late':>6}  (µs; late = camera posts > 1 period late)")
+    print(hdr)
+    for r in rows:
+        print(f"{r['case']:<18}{r['frames']:>8}{r['missed_frames']:>8}{r['median_us']:>9.1f}{r['p99_us']:>9.1f}"
+              f"{r['p999_us']:>9.1f}{r['max_us']:>9.1f}{r['stages']['inference']['median_us']:>9.1f}"
+              f"{r['overhead_median_us']:>10.1f}{r['writer_late_posts']:>6}")
+    print("stages (median µs): " + "; ".join(
+        f"{r['case']}: " + " ".join(f"{k} {v['median_us']:.1f}" for k, v in r["stages"].items() if k != "period")
+        for r in rows))
+    png = args.png or (args.json.with_suffix(".png") if args.json else Path("out") / "bench_loop.png")
+    try:
+        png.parent.mkdir(parents=True, exist_ok=True)
+        _histogram(rows, png)
+        print(f"histogram: {png}")
+    except ImportError:
+        print("histogram skipped: matplotlib not installed (pip install .[plot])", file=sys.stderr)
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        clean = [{k: v for k, v in r.items() if not k.startswith("_")} for r in rows]
+        args.json.write_text(json.dumps(clean, indent=1))
+        print(f"json: {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
