@@ -185,15 +185,25 @@ class Preprocessor:
     def __init__(self, params: PreprocessParams) -> None:
         self.params = params
         p, b = params.pupil_box, params.border
-        self._work = np.empty(params.frame_shape, np.float32)
+        h, w = params.frame_shape
+        self._work = np.empty(h * w, np.float32)
         self._maskf = None if params.mask is None else params.mask.astype(np.float32).ravel()
-        # reference crops pre-scaled by image_norm, border already zero: one subtract per channel per frame
+        # One gather maps the frame onto the (4, P, P) output in a single pass: index of the source pixel of
+        # every output pixel, a 0/1 vector that zeroes the border, and the reference crops pre-scaled by
+        # image_norm (border already zero). Per frame: take, two multiplies, one subtract, all in place.
+        yy, xx = np.mgrid[0:p, 0:p]
+        index = np.empty((4, p, p), np.intp)
         ref = np.zeros((4, p, p), np.float32)
         for c, (y, x) in enumerate(params.origins):
+            index[c] = (yy + y) * w + (xx + x)
             ref[c] = params.reference[y:y + p, x:x + p] * np.float32(params.image_norm)
+        inner = np.zeros((p, p), np.float32)
+        inner[b:p - b, b:p - b] = 1.0
+        ref *= inner
         self._ref = ref
-        self._slices = [(slice(y, y + p), slice(x, x + p)) for y, x in params.origins]
-        self._inner = (slice(b, p - b), slice(b, p - b))
+        self._index = index.ravel()
+        self._inner = np.ascontiguousarray(np.broadcast_to(inner, (4, p, p))).ravel()
+        self._ref_flat = ref.ravel()
 
     @property
     def input_shape(self) -> tuple[int, int, int]:
@@ -224,29 +234,24 @@ class Preprocessor:
         prm = self.params
         if raw.shape != prm.frame_shape:
             raise InputShapeError(f"raw frame shape {raw.shape} != {prm.frame_shape} (camera ROI changed?)")
-        if out.shape != self._ref.shape or out.dtype != np.float32:
-            raise InputShapeError(f"out must be float32 {self._ref.shape}, got {out.dtype} {out.shape}")
-        work = self._work
-        if prm.dark is None:
-            np.copyto(work, raw, casting="unsafe")
+        if out.shape != self._ref.shape or out.dtype != np.float32 or not out.flags.c_contiguous:
+            raise InputShapeError(f"out must be C-contiguous float32 {self._ref.shape}, got {out.dtype} {out.shape}")
+        if prm.dark is not None:
+            src = np.subtract(raw.reshape(-1), prm.dark.reshape(-1), out=self._work, casting="unsafe")
+        elif raw.dtype == np.float32 and raw.flags.c_contiguous:
+            src = raw.reshape(-1)  # a view: no copy of the frame at all
         else:
-            np.subtract(raw, prm.dark, out=work, casting="unsafe")
-        flux = float(np.dot(work.ravel(), self._maskf)) if self._maskf is not None else float(work.sum())
+            src = self._work
+            np.copyto(src, raw.reshape(-1), casting="unsafe")
+        flux = float(np.dot(src, self._maskf)) if self._maskf is not None else float(src.sum())
         if not (flux > prm.min_flux) or flux != flux or flux == float("inf"):
             raise LowFluxError(f"frame flux {flux:.4g} <= min_flux {prm.min_flux:.4g} (source lost or shutter "
                                "closed?); frame skipped", flux)
-        scale = np.float32(prm.image_norm / flux)
-        iy, ix = self._inner
-        for c, (sy, sx) in enumerate(self._slices):
-            o = out[c]
-            np.multiply(work[sy, sx][iy, ix], scale, out=o[iy, ix])
-            np.subtract(o[iy, ix], self._ref[c][iy, ix], out=o[iy, ix])
-        b = prm.border
-        if b:
-            out[:, :b, :] = 0.0
-            out[:, -b:, :] = 0.0
-            out[:, :, :b] = 0.0
-            out[:, :, -b:] = 0.0
+        flat = out.reshape(-1)
+        np.take(src, self._index, out=flat)
+        np.multiply(flat, np.float32(prm.image_norm / flux), out=flat)
+        np.multiply(flat, self._inner, out=flat)
+        np.subtract(flat, self._ref_flat, out=flat)
         return out
 
     def run_batch(self, raw: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:

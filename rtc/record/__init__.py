@@ -1,0 +1,62 @@
+"""Telemetry recording and hardware-in-the-loop replay.
+
+Layout (lowest first):
+
+- ``errors``      RecordError > SessionFormatError, ChunkError (Truncated, Corrupt), ReplayError
+- ``clock``       the streams' CLOCK_ISIO, and the sleep-then-spin scheduler of the replayer
+- ``chunks``      npy chunk files of per-frame records (cnt0, cnt1, atime, writetime, recv, trigger, missed, data)
+- ``manifest``    ``manifest.json``: streams, chunks with CRC-32, drop counters; rewritten atomically
+- ``session``     read a session back (chunks, events, ``rtc record info`` summary)
+- ``events``      ``events.jsonl``: control changes from the daemon's ZeroMQ telemetry
+- ``recorder``    reader thread + preallocated ring + writer thread per stream (``rtc record``)
+- ``replay``      recorded / rate / lockstep / fast replay into streams (``rtc replay``)
+- ``check``       HIL regression: replayed outputs vs recorded outputs, PASS/FAIL report
+- ``xrif``        import MagAO-X streamwriter xrif archives into a session (optional ``fixr``)
+- ``cli``, ``replay_cli``, ``bench``: command lines (``rtc record``, ``rtc replay``, ``rtc bench record``)
+
+Importing this package imports neither streams, ZeroMQ nor fixr; the recorder and replayer do when they start.
+"""
+
+from rtc.record.check import CheckReport, compare_outputs, pair_outputs
+from rtc.record.chunks import ChunkInfo, ChunkWriter, read_chunk, record_dtype
+from rtc.record.errors import (ChunkCorruptError, ChunkError, ChunkTruncatedError, RecordError, ReplayError,
+                               SessionFormatError)
+from rtc.record.events import EventLog, EventTap
+from rtc.record.manifest import Manifest, StreamEntry
+from rtc.record.recorder import Recorder, RecorderConfig, StreamStatistics
+from rtc.record.replay import OutputCapture, ReplayResult, Replayer, Timing, parse_stream_map, parse_timing
+from rtc.record.session import Session, StreamSummary
+from rtc.record.xrif import import_xrif, read_xrif
+
+__all__ = [
+    "CheckReport",
+    "ChunkCorruptError",
+    "ChunkError",
+    "ChunkInfo",
+    "ChunkTruncatedError",
+    "ChunkWriter",
+    "EventLog",
+    "EventTap",
+    "Manifest",
+    "OutputCapture",
+    "RecordError",
+    "Recorder",
+    "RecorderConfig",
+    "ReplayError",
+    "ReplayResult",
+    "Replayer",
+    "Session",
+    "SessionFormatError",
+    "StreamEntry",
+    "StreamStatistics",
+    "StreamSummary",
+    "Timing",
+    "compare_outputs",
+    "import_xrif",
+    "pair_outputs",
+    "parse_stream_map",
+    "parse_timing",
+    "read_chunk",
+    "read_xrif",
+    "record_dtype",
+]
