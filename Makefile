@@ -18,14 +18,14 @@ setup-dev: $(VENV)/.dev
 $(VENV)/bin/python:
 	$(PYTHON) -m venv $(VENV)
 
-# Runtime: numpy, onnxruntime, posix-ipc, pyzmq, msgpack, plus matplotlib for the demo's figures.
+# Runtime: numpy, onnxruntime, posix-ipc, pyzmq, msgpack; plus scipy for the simulator, matplotlib for figures.
 $(VENV)/.runtime: pyproject.toml | $(VENV)/bin/python
-	$(PIP) install -e '.[plot]'
+	$(PIP) install -e '.[sim,plot]'
 	touch $@
 
 # Development: adds torch 2.13.0 (CPU) and onnx for training/export, pytest, hcipy and scipy for the tests.
 $(VENV)/.dev: pyproject.toml | $(VENV)/bin/python
-	$(PIP) install -e '.[plot,train,test]'
+	$(PIP) install -e '.[sim,plot,train,test]'
 	touch $@ $(VENV)/.runtime
 
 clean:

@@ -1,0 +1,85 @@
+"""Multi-layer frozen-flow atmosphere: the turbulence at the head of the optical chain.
+
+Each layer is one large periodic von Karman screen (:mod:`sim_hw.screens`), made once and seeded, weighted by its
+Cn2 fraction and translated at its wind velocity with bilinear sub-pixel interpolation; :meth:`Atmosphere.opd_nm`
+sums the layers over the pupil at time ``t``. No scintillation (on-axis, geometric sum of layers).
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from .screens import von_karman_screen
+
+__all__ = ["Atmosphere"]
+
+log = logging.getLogger(__name__)
+
+
+class Atmosphere:
+    """Frozen-flow layers over an ``n`` x ``n`` pupil grid.
+
+    Parameters
+    ----------
+    cfg : AtmosphereConfig
+        Layers, r0 (m at ``r0_wavelength_nm``), outer scale, winds.
+    n : int
+        Pupil grid pixels across the diameter.
+    diameter_m : float
+        Pupil diameter (m); pixel = diameter_m / n.
+    rng : numpy.random.Generator
+        Seeded generator for the screens.
+    """
+
+    def __init__(self, cfg, n: int, diameter_m: float, rng: np.random.Generator):
+        self.cfg = cfg
+        self.n = n
+        self.pixel_m = diameter_m / n
+        size = cfg.screen_px or _auto_size(n, self.pixel_m, cfg.outer_scale_m)
+        self.screen_px = size
+        n_layers = len(cfg.heights_m)
+        w = np.asarray(cfg.cn2_fractions, float)
+        w = w / w.sum()
+        self.layers = von_karman_screen(rng, size, self.pixel_m, cfg.r0_m, cfg.outer_scale_m,
+                                        cfg.r0_wavelength_nm, count=n_layers)
+        for i in range(n_layers):
+            self.layers[i] *= np.float32(np.sqrt(w[i]))
+        speed = np.asarray(cfg.wind_speeds_m_s, float) * cfg.wind_scale / self.pixel_m  # px/s
+        ang = np.asarray(cfg.wind_directions_rad, float)
+        self.velocity_px_s = np.stack([speed * np.sin(ang), speed * np.cos(ang)], axis=1)  # (vy, vx)
+        # Random start positions so layers do not all begin at the same screen corner.
+        self.origin_px = rng.uniform(0, size, size=(n_layers, 2))
+        self._ar = np.arange(n + 1)
+        self._li = np.arange(n_layers)[:, None, None]
+        log.debug("atmosphere: %d layers of %d^2 px (%.1f m)", n_layers, size, size * self.pixel_m)
+
+    def opd_nm(self, t_s: float, out: np.ndarray | None = None) -> np.ndarray:
+        """Summed OPD (nm) over the pupil grid at time ``t_s`` (s); (n, n) float32."""
+        size = self.screen_px
+        pos = self.origin_px + self.velocity_px_s * t_s          # (layers, 2) fractional screen positions
+        ipos = np.floor(pos).astype(np.int64)
+        frac = (pos - ipos).astype(np.float32)
+        rows = (ipos[:, 0, None] + self._ar[None, :]) % size     # (layers, n + 1)
+        cols = (ipos[:, 1, None] + self._ar[None, :]) % size
+        sub = self.layers[self._li, rows[:, :, None], cols[:, None, :]]   # one gather for all layers
+        fy, fx = frac[:, 0, None, None], frac[:, 1, None, None]
+        # Bilinear interpolation between the four neighbouring screen samples, summed over layers.
+        top = sub[:, :-1, :-1] * (1 - fx) + sub[:, :-1, 1:] * fx
+        bot = sub[:, 1:, :-1] * (1 - fx) + sub[:, 1:, 1:] * fx
+        res = np.sum(top * (1 - fy) + bot * fy, axis=0, dtype=np.float32)
+        if out is None:
+            return res
+        out[...] = res
+        return out
+
+    @property
+    def n_layers(self) -> int:
+        """Number of layers."""
+        return len(self.layers)
+
+
+def _auto_size(n: int, pixel_m: float, outer_scale_m: float) -> int:
+    want = max(4 * outer_scale_m / pixel_m, 8 * n)
+    return int(2 ** int(np.ceil(np.log2(want))))

@@ -1,0 +1,104 @@
+"""``rtc sim``: run the simulated MagAO-X bench on streams (camera, DM, science camera, truth).
+
+Thin command-line layer over :class:`sim_hw.process.SimProcess`; SIGTERM and SIGINT end the run after the
+current frame, with every stream left consistent (never half-written).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+
+from conftree import ConfigError
+
+from .config import config_names, load_sim_config
+from .errors import SimError
+
+__all__ = ["main"]
+
+log = logging.getLogger(__name__)
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="rtc sim",
+        description="Run the simulated MagAO-X bench: writes the camera, science and truth streams and applies "
+                    "the DM stream (created flat if missing).",
+        epilog="environment: MILK_SHM_DIR (stream directory), UPWFS_CACHE_DIR (modal-basis cache), "
+               "RTC_LOG_LEVEL. Shipped configs: " + ", ".join(config_names()),
+    )
+    p.add_argument("config", nargs="?", default="small", help="config name or TOML path (default: small)")
+    p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep",
+                   help="lockstep: one frame per DM update, exact loop timing; realtime: wall-clock cadence")
+    p.add_argument("--seed", type=int, default=None, help="seed of screens and noise (default: config's)")
+    mod = p.add_mutually_exclusive_group()
+    mod.add_argument("--modulated", dest="modulated", action="store_true", default=None,
+                     help="modulated pyramid (radius wfs.modulation_lambda_over_d)")
+    mod.add_argument("--unmodulated", dest="modulated", action="store_false", help="unmodulated pyramid")
+    p.add_argument("--magnitude", type=float, default=None, help="guide-star magnitude (default: config's)")
+    p.add_argument("--frames", type=int, default=None, help="stop after N frames")
+    p.add_argument("--duration", type=float, default=None, help="stop after S seconds of simulated time")
+    p.add_argument("--no-truth", action="store_true", help="do not write the simtruth stream")
+    p.add_argument("--wait-reader", type=float, default=0.0, metavar="S",
+                   help="wait up to S seconds for a camera reader before the first frame")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config value, e.g. --set atmosphere.r0_m=0.12 (repeatable; TOML literal)")
+    return p
+
+
+def _overrides(items: list[str]) -> dict:
+    import tomllib
+
+    out: dict = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ConfigError(f"--set {item!r}: expected KEY=VALUE")
+        try:
+            parsed = tomllib.loads(f"v = {value}")["v"]
+        except tomllib.TOMLDecodeError:
+            parsed = value
+        node = out
+        parts = key.split(".")
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+        node[parts[-1]] = parsed
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``rtc sim``; returns 0 ok, 1 failure, 2 usage."""
+    args = _build_parser().parse_args(argv)
+    if args.frames is not None and args.frames < 1:
+        print("rtc sim: --frames must be >= 1", file=sys.stderr)
+        return 2
+    try:
+        cfg = load_sim_config(args.config, _overrides(args.set))
+    except ConfigError as exc:
+        print(f"rtc sim: config error: {exc}", file=sys.stderr)
+        return 2
+    from .process import SimProcess   # streams only when actually running
+
+    try:
+        proc = SimProcess(cfg, clock=args.clock, seed=args.seed, modulated=args.modulated,
+                          magnitude=args.magnitude, truth=not args.no_truth, wait_reader_s=args.wait_reader)
+    except ConfigError as exc:
+        print(f"rtc sim: config error: {exc}", file=sys.stderr)
+        return 2
+    old = {s: signal.signal(s, proc.request_stop) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        log.info("rtc sim: %s, %s clock, %s sensor", cfg.name, args.clock,
+                 "modulated" if proc.modulated else "unmodulated")
+        stats = proc.run(frames=args.frames, duration_s=args.duration)
+    except (SimError, OSError) as exc:
+        print(f"rtc sim: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+    log.info("rtc sim: done: %d frames (%.3f s simulated) in %.1f s wall; DM updates %d, timeouts %d, "
+             "overruns %d, late commands %d", stats.frames, stats.sim_s, stats.wall_s, stats.dm_updates,
+             stats.dm_timeouts, stats.overruns, stats.late_commands)
+    return 0

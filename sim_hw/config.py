@@ -1,0 +1,260 @@
+"""The simulator's configuration tree (frozen dataclasses read from TOML by conftree).
+
+One section per component of the simulated bench: ``telescope``, ``wfs``, ``dm``, ``modes``, ``atmosphere``,
+``photons``, ``camera``, ``science``, ``timing``, ``streams``. :func:`load_sim_config` reads a named config
+shipped in ``sim_hw/configs/`` ('small', 'magaox', 'elt_toy') or a TOML path; bad values raise
+:class:`conftree.ConfigError` naming the dotted key.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import conftree
+from conftree import ConfigError, bounds, choices
+
+__all__ = [
+    "SimConfig", "TelescopeConfig", "WfsConfig", "DmConfig", "ModesConfig", "AtmosphereConfig", "PhotonsConfig",
+    "CameraConfig", "ScienceConfig", "TimingConfig", "StreamsConfig", "load_sim_config", "config_names",
+    "config_hash",
+]
+
+CONFIG_DIR = Path(__file__).with_name("configs")
+
+# Las Campanas (Males & Guyon 2018; mxlib aoAtmosphere::loadLCO): heights, Cn2 fractions, speeds, directions.
+_LCO_HEIGHTS = (250.0, 500.0, 1000.0, 2000.0, 4000.0, 8000.0, 16000.0)
+_LCO_FRACTIONS = (0.42, 0.029, 0.062, 0.16, 0.11, 0.10, 0.12)
+_LCO_SPEEDS = (10.0, 10.0, 20.0, 20.0, 25.0, 30.0, 25.0)
+_LCO_DIRECTIONS = (1.05, 1.05, 1.31, 1.31, 1.75, 1.92, 1.75)
+
+
+def _fail(section: str, key: str, msg: str) -> None:
+    raise ConfigError(f"{section}.{key}: {msg}")
+
+
+@dataclass(frozen=True)
+class TelescopeConfig:
+    """Aperture: kind and outer diameter (m)."""
+
+    pupil: str = field(default="magellan", metadata=choices("magellan", "elt_toy", "circular"))
+    diameter_m: float = field(default=6.5, metadata=bounds(0.1, 100.0))
+
+
+@dataclass(frozen=True)
+class WfsConfig:
+    """Pyramid WFS geometry (see docs/architecture.md: (2P, 2P) frame, pupils P - 4 px across)."""
+
+    pupil_box_px: int = field(default=24, metadata=bounds(8, 512))        # P, detector px per quadrant
+    sampling: int = field(default=2, metadata=bounds(1, 8))               # simulation px per detector px
+    padding_q: float = field(default=3.0, metadata=bounds(1.0, 16.0))     # FFT size / pupil px (focal px per l/D)
+    allow_low_padding: bool = False                                       # q < 3 only when explicitly wanted
+    wavelength_nm: float = field(default=875.0, metadata=bounds(100.0, 5000.0))
+    field_stop_lambda_over_d: float = field(default=0.0, metadata=bounds(0.0, 1000.0))  # 0 -> N/2 (hcipy)
+    modulated: bool = False                                               # default sensor of `rtc sim`
+    modulation_lambda_over_d: float = field(default=3.0, metadata=bounds(0.0, 50.0))
+    modulation_steps: int = field(default=0, metadata=bounds(0, 512))     # 0 -> 4 ceil(2 pi r / 4)
+    # fast: one forward FFT, shifted masks; exact: tilt the input per step (2x the FFTs, = hcipy's slow method)
+    modulation_method: str = field(default="fast", metadata=choices("fast", "exact"))
+
+    def __post_init__(self):
+        if self.padding_q < 3.0 and not self.allow_low_padding:
+            _fail("wfs", "padding_q", f"must be >= 3 (got {self.padding_q}); set wfs.allow_low_padding = true "
+                  "to accept pupil-plane wrap-around errors")
+        n = (self.pupil_box_px - 4) * self.sampling
+        m = int(round(self.padding_q * n))
+        if m % 2:
+            _fail("wfs", "padding_q", f"q * N = {self.padding_q} * {n} must be an even integer")
+        if 2 * self.pupil_box_px * self.sampling > m:
+            _fail("wfs", "padding_q", f"FFT size {m} is smaller than the detector crop "
+                  f"{2 * self.pupil_box_px * self.sampling}; raise padding_q")
+
+    @property
+    def n_pupil(self) -> int:
+        """N, simulation pixels across the pupil diameter."""
+        return (self.pupil_box_px - 4) * self.sampling
+
+    @property
+    def fft_size(self) -> int:
+        """M = q N, the FFT size."""
+        return int(round(self.padding_q * self.n_pupil))
+
+    @property
+    def n_steps(self) -> int:
+        """Modulation points on the circle (OOPAO's 4 ceil(2 pi r / 4) unless set)."""
+        if self.modulation_steps:
+            return self.modulation_steps
+        return max(4, 4 * math.ceil(2 * math.pi * self.modulation_lambda_over_d / 4))
+
+
+@dataclass(frozen=True)
+class DmConfig:
+    """Deformable mirror: square grid of Gaussian influence functions, surface stroke limit (um)."""
+
+    n_act: int = field(default=14, metadata=bounds(2, 200))
+    crosstalk: float = field(default=0.15, metadata=bounds(0.01, 0.9))
+    pitch_m: float = field(default=0.0, metadata=bounds(0.0, 10.0))        # 0 -> D / n_act
+    stroke_um: float = field(default=1.75, metadata=bounds(0.01, 100.0))   # |surface| limit per actuator
+
+
+@dataclass(frozen=True)
+class ModesConfig:
+    """Modal basis: Fourier modes on the DM, orthonormalised on the pupil, lowest spatial frequency first."""
+
+    kind: str = field(default="fourier", metadata=choices("fourier", "petals+fourier"))
+    n_modes: int = field(default=150, metadata=bounds(1, 20000))
+    max_radius_cpp: float = field(default=0.0, metadata=bounds(0.0, 500.0))  # 0 -> n_act / 2 (DM Nyquist)
+    reject_tol: float = field(default=0.1, metadata=bounds(1e-6, 0.99))       # drop modes with less new content
+    # Tikhonov weight of the DM fit, relative to the most-seen actuator: keeps barely-seen edge actuators small.
+    regularisation: float = field(default=1e-2, metadata=bounds(0.0, 10.0))
+    cache: bool = True
+
+
+@dataclass(frozen=True)
+class AtmosphereConfig:
+    """Multi-layer von Karman frozen flow (defaults: Las Campanas, 7 layers)."""
+
+    r0_m: float = field(default=0.16, metadata=bounds(0.01, 10.0, lo_open=True))
+    r0_wavelength_nm: float = field(default=500.0, metadata=bounds(100.0, 5000.0))
+    outer_scale_m: float = field(default=25.0, metadata=bounds(0.1, 1e4))
+    heights_m: tuple[float, ...] = field(default=_LCO_HEIGHTS, metadata=bounds(0.0, 1e5))
+    cn2_fractions: tuple[float, ...] = field(default=_LCO_FRACTIONS, metadata=bounds(0.0, 1.0))
+    wind_speeds_m_s: tuple[float, ...] = field(default=_LCO_SPEEDS, metadata=bounds(0.0, 200.0))
+    wind_directions_rad: tuple[float, ...] = _LCO_DIRECTIONS
+    wind_scale: float = field(default=1.0, metadata=bounds(0.0, 100.0))
+    screen_px: int = field(default=0, metadata=bounds(0, 16384))   # 0 -> power of 2 >= max(4 L0, 8 D)
+    enabled: bool = True
+
+    def __post_init__(self):
+        n = len(self.heights_m)
+        for key in ("cn2_fractions", "wind_speeds_m_s", "wind_directions_rad"):
+            if len(getattr(self, key)) != n:
+                _fail("atmosphere", key, f"needs one value per layer ({n} heights_m), got {len(getattr(self, key))}")
+        if n == 0:
+            _fail("atmosphere", "heights_m", "needs at least one layer")
+        if sum(self.cn2_fractions) <= 0:
+            _fail("atmosphere", "cn2_fractions", "must not all be zero")
+        if self.screen_px and self.screen_px & (self.screen_px - 1):
+            _fail("atmosphere", "screen_px", f"must be a power of two (or 0 for automatic), got {self.screen_px}")
+
+
+@dataclass(frozen=True)
+class PhotonsConfig:
+    """Photon budget: guide-star magnitude and the WFS zero point (detected ph/s at magnitude 0)."""
+
+    magnitude: float = field(default=8.0, metadata=bounds(-5.0, 30.0))
+    zero_point_ph_s: float = field(default=5.3e10, metadata=bounds(1.0, 1e15))
+    throughput: float = field(default=1.0, metadata=bounds(0.0, 1.0, lo_open=True))
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """WFS camera (OCAM2K-like EMCCD): noise model and its parameters."""
+
+    model: str = field(default="emccd", metadata=choices("emccd", "poisson", "noiseless"))
+    em_gain: float = field(default=600.0, metadata=bounds(1.0, 1e4))
+    read_noise_e: float = field(default=180.0, metadata=bounds(0.0, 1e4))      # output amplifier, before /gain
+    dark_e_px_s: float = field(default=20.0, metadata=bounds(0.0, 1e6))
+    cic_e_px_frame: float = field(default=0.001, metadata=bounds(0.0, 1.0))
+
+
+@dataclass(frozen=True)
+class ScienceConfig:
+    """Science camera: PSF wavelength, sampling (px per lambda/D), image size, decimation of the stream."""
+
+    wavelength_nm: float = field(default=1600.0, metadata=bounds(100.0, 20000.0))
+    oversampling: int = field(default=2, metadata=bounds(1, 8))
+    image_px: int = field(default=64, metadata=bounds(8, 1024))
+    decimation: int = field(default=10, metadata=bounds(1, 100000))
+
+
+@dataclass(frozen=True)
+class TimingConfig:
+    """Loop timing: frame rate, command latency from mid-exposure (frames), sub-steps per frame."""
+
+    frame_rate_hz: float = field(default=2000.0, metadata=bounds(1.0, 1e5))
+    loop_delay_frames: float = field(default=1.5, metadata=bounds(0.0, 100.0))
+    substeps: int = field(default=2, metadata=bounds(1, 64))
+    integrate: str = field(default="opd", metadata=choices("opd", "intensity"))
+    dm_timeout_s: float = field(default=1.0, metadata=bounds(0.0, 3600.0, lo_open=True))
+    status_interval_s: float = field(default=5.0, metadata=bounds(0.1, 3600.0))
+
+    def __post_init__(self):
+        # The command is applied at (k + 1/2 + delay) T, which must fall on a sub-step boundary.
+        x = (0.5 + self.loop_delay_frames) * self.substeps
+        if abs(x - round(x)) > 1e-9:
+            _fail("timing", "loop_delay_frames", f"{self.loop_delay_frames} + 0.5 must be a multiple of "
+                  f"1/substeps = 1/{self.substeps}; change timing.substeps or the delay")
+
+
+@dataclass(frozen=True)
+class StreamsConfig:
+    """Stream names used by `rtc sim`."""
+
+    camera: str = "camwfs"
+    dm: str = "dm00disp"
+    science: str = "camsci"
+    truth: str = "simtruth"
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """The whole simulated bench."""
+
+    name: str = "custom"
+    seed: int = field(default=0, metadata=bounds(0, 2**63 - 1))
+    telescope: TelescopeConfig = field(default_factory=TelescopeConfig)
+    wfs: WfsConfig = field(default_factory=WfsConfig)
+    dm: DmConfig = field(default_factory=DmConfig)
+    modes: ModesConfig = field(default_factory=ModesConfig)
+    atmosphere: AtmosphereConfig = field(default_factory=AtmosphereConfig)
+    photons: PhotonsConfig = field(default_factory=PhotonsConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    science: ScienceConfig = field(default_factory=ScienceConfig)
+    timing: TimingConfig = field(default_factory=TimingConfig)
+    streams: StreamsConfig = field(default_factory=StreamsConfig)
+
+    def __post_init__(self):
+        if self.modes.kind == "petals+fourier" and self.telescope.pupil != "elt_toy":
+            _fail("modes", "kind", "'petals+fourier' needs telescope.pupil = 'elt_toy'")
+
+
+def config_names() -> list[str]:
+    """Names of the configs shipped in sim_hw/configs/."""
+    return sorted(p.stem for p in CONFIG_DIR.glob("*.toml"))
+
+
+def load_sim_config(name_or_path: str | Path = "small", overrides: dict | None = None) -> SimConfig:
+    """Load a shipped config by name ('small', 'magaox', 'elt_toy') or a TOML file by path.
+
+    Parameters
+    ----------
+    name_or_path : str or Path
+        Config name or path to a ``.toml`` file.
+    overrides : dict, optional
+        Nested dict of values that win over the file, e.g. ``{"photons": {"magnitude": 10.0}}``.
+
+    Raises
+    ------
+    conftree.ConfigError
+        Unknown name, unknown key or bad value (the message names the dotted key).
+    """
+    text = str(name_or_path)
+    path = Path(text)
+    if not text.endswith(".toml") and not path.exists():
+        path = CONFIG_DIR / f"{text}.toml"
+        if not path.exists():
+            raise ConfigError(f"{text}: no such simulator config (shipped: {', '.join(config_names())}; "
+                              "or give a path to a .toml file)")
+    return conftree.load(SimConfig, path, overrides)
+
+
+def config_hash(cfg, *sections: str) -> str:
+    """Short stable hash of the named sections of ``cfg`` (all when none), for on-disk caches."""
+    data = conftree.to_dict(cfg)
+    if sections:
+        data = {s: data[s] for s in sections}
+    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]

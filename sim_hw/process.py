@@ -1,0 +1,254 @@
+"""The `rtc sim` process: the simulated bench on ImageStreamIO streams.
+
+Top of the simulator: a :class:`~sim_hw.timeline.Timeline` (physics in simulated time) driven by one of two
+clocks, writing the camera, science and truth streams and reading the DM stream it applies.
+
+Streams (names from the config's ``[streams]``):
+
+- camera ``camwfs``  (2P, 2P) float32 raw frames; keywords ``frame``, ``t_sim_s``, ``magnitude``, ``sensor``,
+  ``modulation``, ``photons``, ``frame_rate_hz``, ``camera``, ``config``
+- DM ``dm00disp``    (n_act, n_act) float32, um of surface; opened if present (created flat if missing)
+- science ``camsci`` (image_px, image_px) float32 PSF (unaberrated peak = 1), every ``science.decimation``
+  frames; keywords ``frame``, ``strehl``, ``strehl_long``, ``resid_rms_nm``, ``lambda_nm``
+- truth ``simtruth`` (n_modes,) float32 true modal coefficients (nm) of the residual, every frame; keywords
+  ``frame``, ``resid_rms_nm``
+
+Clocks: ``lockstep`` posts frame k, waits for the DM stream's next update (at most ``timing.dm_timeout_s``, then
+carries on with the last command and counts a timeout) and schedules that command ``loop_delay_frames`` after
+the centre of exposure k; ``realtime`` posts frames on the wall-clock cadence and applies whatever command is
+newest at each frame start, counting overruns.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from streams import Stream, StreamNotFoundError, StreamReader, WouldBlock, stream_path
+
+from .errors import SimStreamError
+from .simbench import build_bench
+from .timeline import Timeline
+
+__all__ = ["SimProcess", "RunStats"]
+
+log = logging.getLogger(__name__)
+_SLICE_S = 0.1   # longest uninterrupted wait, so a stop request is noticed quickly
+
+
+@dataclass(frozen=True)
+class RunStats:
+    """Summary of one run of the simulated bench."""
+
+    frames: int
+    """Camera frames posted."""
+    dm_updates: int
+    """DM stream updates applied."""
+    dm_timeouts: int
+    """Lockstep frames that went on without a DM update (waited ``dm_timeout_s``)."""
+    overruns: int
+    """Realtime frames posted after their deadline."""
+    late_commands: int
+    """Commands that arrived after their application time (applied at the next sub-step)."""
+    wall_s: float
+    """Wall-clock duration of the run."""
+    sim_s: float
+    """Simulated time covered."""
+
+
+class SimProcess:
+    """Run the simulated bench on streams.
+
+    Parameters
+    ----------
+    cfg : SimConfig
+        Validated configuration.
+    clock : {'lockstep', 'realtime'}
+    seed : int, optional
+        Overrides ``cfg.seed`` (screens and camera noise).
+    modulated : bool, optional
+        Overrides ``cfg.wfs.modulated``.
+    magnitude : float, optional
+        Overrides ``cfg.photons.magnitude``.
+    truth : bool
+        Write the ``simtruth`` stream (needs the modal basis; built once, then cached).
+    wait_reader_s : float
+        Before the first frame, wait up to this long for a reader on the camera stream (0: do not wait).
+    """
+
+    def __init__(self, cfg, *, clock: str = "lockstep", seed: int | None = None, modulated: bool | None = None,
+                 magnitude: float | None = None, truth: bool = True, wait_reader_s: float = 0.0):
+        if clock not in ("lockstep", "realtime"):
+            raise ValueError(f"clock must be 'lockstep' or 'realtime', got {clock!r}")
+        if magnitude is not None:
+            cfg = _replace(cfg, "photons", magnitude=float(magnitude))
+        self.cfg = cfg
+        self.clock = clock
+        self.modulated = cfg.wfs.modulated if modulated is None else bool(modulated)
+        self.bench = build_bench(cfg, seed)
+        self.truth = truth
+        self.wait_reader_s = wait_reader_s
+        self.stop_requested = False
+        self._streams: list[Stream] = []
+
+    def request_stop(self, *_args) -> None:
+        """Ask the loop to end after the current frame (signal-handler safe)."""
+        self.stop_requested = True
+
+    # ------------------------------------------------------------------ streams
+    def _open_dm(self) -> Stream:
+        name, n = self.cfg.streams.dm, self.bench.dm.n_act
+        if stream_path(name).exists():
+            try:
+                s = Stream.open(name)
+            except StreamNotFoundError:
+                s = None
+            if s is not None:
+                if s.shape != (n, n):
+                    raise SimStreamError(f"DM stream {name!r} has shape {s.shape}, the config's DM needs ({n}, {n});"
+                                         f" remove it (rtc streams rm {name}) or use a matching config")
+                return s
+        s = Stream.create(name, (n, n), np.float32, nb_keywords=4)
+        s.write(np.zeros((n, n), np.float32))
+        log.info("created flat DM stream %s (%d x %d)", name, n, n)
+        return s
+
+    def _create_outputs(self, wfs):
+        st, cfg = self.cfg.streams, self.cfg
+        cam = Stream.create(st.camera, wfs.frame_shape, np.float32, nb_keywords=16)
+        static = {"magnitude": float(cfg.photons.magnitude), "sensor": "modulated" if self.modulated else "unmodulated",
+                  "modulation": float(wfs.modulation), "photons": float(wfs.photons),
+                  "frame_rate_hz": float(cfg.timing.frame_rate_hz), "camera": cfg.camera.model,
+                  "config": cfg.name[:15], "frame": 0, "t_sim_s": 0.0}
+        for k, v in static.items():
+            cam.set_keyword(k, v)
+        sci = Stream.create(st.science, (self.bench.science.image_px,) * 2, np.float32, nb_keywords=8)
+        for k, v in {"frame": 0, "strehl": 0.0, "strehl_long": 0.0, "resid_rms_nm": 0.0,
+                     "lambda_nm": float(cfg.science.wavelength_nm)}.items():
+            sci.set_keyword(k, v)
+        tru = None
+        if self.truth:
+            tru = Stream.create(st.truth, (self.bench.modes.n_modes,), np.float32, nb_keywords=4)
+            tru.set_keyword("frame", 0)
+            tru.set_keyword("resid_rms_nm", 0.0)
+        self._streams += [s for s in (cam, sci, tru) if s is not None]
+        return cam, sci, tru
+
+    # ------------------------------------------------------------------ the loop
+    def run(self, frames: int | None = None, duration_s: float | None = None) -> RunStats:
+        """Run until ``frames`` frames, ``duration_s`` of simulated time, or a stop request.
+
+        Raises
+        ------
+        SimStreamError
+            The DM stream exists with the wrong shape.
+        """
+        wfs = self.bench.wfs(self.modulated)
+        t = self.cfg.timing
+        if duration_s is not None:
+            n_dur = int(round(duration_s * t.frame_rate_hz))
+            frames = n_dur if frames is None else min(frames, n_dur)
+        dm = self._open_dm()
+        self._streams.append(dm)
+        dm_reader = StreamReader(dm)
+        tl = Timeline(self.bench, self.modulated, command_um=np.array(dm.array, np.float32))
+        cam, sci, tru = self._create_outputs(wfs)
+        self._wait_for_reader(cam)
+        dm_buf = np.empty((self.bench.dm.n_act,) * 2, np.float32)
+        n_updates = n_timeouts = n_over = 0
+        cam_cnt0_first = None
+        last_status = t0 = time.monotonic()
+        k = 0
+        try:
+            while not self.stop_requested and (frames is None or k < frames):
+                if self.clock == "realtime":
+                    n_updates += self._poll_dm(dm_reader, dm_buf, tl)
+                f = tl.next_frame()
+                if self.clock == "realtime":
+                    deadline = t0 + (f.index + 1) * tl.frame_s
+                    slack = deadline - time.monotonic()
+                    if slack > 0:
+                        time.sleep(slack)
+                    else:
+                        n_over += 1
+                cnt0 = self._post(f, cam, sci, tru)
+                if cam_cnt0_first is None:
+                    cam_cnt0_first = cnt0 - f.index
+                k += 1
+                if self.clock == "lockstep" and (frames is None or k < frames):
+                    got = self._await_dm(dm_reader, dm_buf, t.dm_timeout_s, cam.inode)
+                    if got is None:
+                        n_timeouts += 1
+                    else:
+                        # Trace the command to the camera frame that made it when the writer recorded it.
+                        src = got - cam_cnt0_first if got > 0 else f.index
+                        tl.submit(dm_buf, from_frame=min(src, f.index) if src >= 0 else f.index)
+                        n_updates += 1
+                now = time.monotonic()
+                if now - last_status >= t.status_interval_s:
+                    last_status = now
+                    log.info("frame %d  t_sim %.3f s  %.1f frames/s  resid %.1f nm  dm updates %d  timeouts %d"
+                             "  overruns %d", f.index, f.t_center_s, k / (now - t0), f.residual_rms_nm,
+                             n_updates, n_timeouts, n_over)
+        finally:
+            dm_reader.close()
+            for s in self._streams:
+                s.close()
+            self._streams.clear()
+        wall = time.monotonic() - t0
+        return RunStats(k, n_updates, n_timeouts, n_over, tl.late_commands, wall, k * tl.frame_s)
+
+    def _wait_for_reader(self, cam: Stream) -> None:
+        end = time.monotonic() + self.wait_reader_s
+        while self.wait_reader_s > 0 and not cam.reader_pids() and time.monotonic() < end and not self.stop_requested:
+            time.sleep(0.01)
+
+    def _post(self, f, cam: Stream, sci: Stream, tru: Stream | None) -> int:
+        cam.set_keyword("frame", f.index)
+        cam.set_keyword("t_sim_s", float(f.t_center_s))
+        cnt0 = cam.write(f.raw)
+        science = self.bench.science
+        img, strehl = science.accumulate(f.residual_opd_nm)
+        if f.index % self.cfg.science.decimation == 0:
+            sci.set_keyword("frame", f.index)
+            sci.set_keyword("strehl", strehl)
+            sci.set_keyword("strehl_long", science.strehl_long)
+            sci.set_keyword("resid_rms_nm", f.residual_rms_nm)
+            sci.write(img)
+        if tru is not None:
+            tru.set_keyword("frame", f.index)
+            tru.set_keyword("resid_rms_nm", f.residual_rms_nm)
+            tru.write(self.bench.modes.project(f.residual_opd_nm))
+        return cnt0
+
+    def _await_dm(self, reader: StreamReader, buf: np.ndarray, timeout_s: float, cam_inode: int) -> int | None:
+        """Wait for the next DM update; its trigger cnt0 on the camera stream (0 if unrecorded), None on timeout."""
+        end = time.monotonic() + timeout_s
+        while not self.stop_requested:
+            left = end - time.monotonic()
+            if left <= 0:
+                return None
+            try:
+                fr = reader.read(timeout=min(left, _SLICE_S), out=buf)
+            except TimeoutError:
+                continue
+            return int(fr.trigger_cnt0) if fr.trigger_inode == cam_inode else 0
+        return None
+
+    @staticmethod
+    def _poll_dm(reader: StreamReader, buf: np.ndarray, tl: Timeline) -> int:
+        try:
+            reader.read_nowait(out=buf)
+        except WouldBlock:
+            return 0
+        tl.submit_now(buf)
+        return 1
+
+
+def _replace(cfg, section: str, **values):
+    import dataclasses
+
+    return dataclasses.replace(cfg, **{section: dataclasses.replace(getattr(cfg, section), **values)})
