@@ -122,6 +122,7 @@ class Commands:
         self.changes += 1
         log.info("set %s = %s (was %s)%s", name, _summary(value), _summary(old),
                  "" if applied else " [queued: no frame boundary yet]")
+        lp.emit("param", name=name, old=old, new=value, applied=applied)
         return {"name": name, "applied": applied}
 
     def _setter(self, name: str, value):
@@ -165,6 +166,7 @@ class Commands:
         applied = lp.submit(apply, wait=self._wait_s)
         self.changes += 1
         log.info("zero: modal command and loop channel set to 0")
+        lp.emit("event", kind="zero", applied=applied)
         return {"applied": applied}
 
     def cmd_step(self, msg: dict) -> dict:
@@ -174,11 +176,13 @@ class Commands:
         applied = self.loop.submit(lambda: self.loop.controller.step(n), wait=self._wait_s)
         self.changes += 1
         log.info("step: loop closed for %d frames", n)
+        self.loop.emit("event", kind="step", n=n, applied=applied)
         return {"n": n, "applied": applied}
 
     def cmd_reset_counters(self, msg: dict) -> dict:
         applied = self.loop.submit(self.loop.controller.reset_counters, wait=self._wait_s)
         log.info("limit-hit counters reset")
+        self.loop.emit("event", kind="reset_counters", applied=applied)
         return {"applied": applied}
 
     def cmd_swap(self, msg: dict) -> dict:
@@ -196,6 +200,7 @@ class Commands:
         switched = lp.engine is engine
         self.changes += 1
         log.info("swap: %s -> %s (%s)", old, path, "switched" if switched else "pending a frame boundary")
+        lp.emit("event", kind="swap_request", old=old, new=path, switched=switched)
         return {"switched": switched, **report}
 
     # ------------------------------------------------------------------ telemetry

@@ -81,6 +81,7 @@ class OutputsConfig:
     modecmd: str = "modecmd"
     wfsim: str = "wfsim"
     wfsim_decimation: int = field(default=0, metadata=bounds(0, 100000))  # 0: no wfsim stream
+    timing: str = "timing"  # per-frame stage times (µs, rtc.timing.STAGES order) for the recorder; '' disables
     # semaphores (= concurrent readers) of every stream the daemon creates: each one costs ~1 µs per post
     nb_sem: int = field(default=4, metadata=bounds(1, 10))
 

@@ -28,7 +28,7 @@ from rtc.dmcomb import DmCombiner, load_m2c
 from rtc.errors import DaemonConfigError
 from rtc.params import daemon_params
 from rtc.safety import SafetyMonitor
-from rtc.timing import LoopTimer
+from rtc.timing import STAGES, LoopTimer
 from streams import Stream, StreamError, StreamNotFoundError, now_ns
 
 __all__ = ["RtcLoop", "LOOP_STATES", "build_preprocessor", "open_engine"]
@@ -118,6 +118,10 @@ class RtcLoop:
         self.x = np.zeros(self.input_shape, np.float32)  # engine input (preprocessed frame)
         self.modeval = np.zeros(self.n_modes, np.float32)
         self.raw: np.ndarray | None = None
+        self.timing_us = np.zeros(len(STAGES), np.float32)  # the <loop>_timing frame
+        # (topic, payload) for the telemetry socket: parameter changes and loop events; appended from any
+        # thread (deque appends are atomic), drained by the control server
+        self.events: collections.deque = collections.deque(maxlen=4096)
         self.fallback = None  # (engine, preprocessor, label), loaded and warm before the loop starts
         if cfg.safety.fallback_engine:
             fb = self._load_engine(cfg.safety.fallback_engine)
@@ -179,6 +183,8 @@ class RtcLoop:
         self.streams["modecmd"] = mk(self.name(cfg.outputs.modecmd), (self.n_modes,))
         if cfg.outputs.wfsim_decimation:
             self.streams["wfsim"] = mk(self.name(cfg.outputs.wfsim), self.input_shape)
+        if cfg.outputs.timing:
+            self.streams["timing"] = mk(self.name(cfg.outputs.timing), (len(STAGES),))
         shape = (self.n_act, self.n_act)
         chans = []
         for k in range(cfg.dm.n_channels):
@@ -211,6 +217,10 @@ class RtcLoop:
         return Stream.create(name, shape, np.float32, nb_sem=self.cfg.outputs.nb_sem, exist_ok="reuse")
 
     # ------------------------------------------------------------------ cross-thread requests
+    def emit(self, topic: str, **data: object) -> None:
+        """Queue an event for the telemetry socket (topics ``param`` and ``event``), stamped with frame and time."""
+        self.events.append((topic, {**data, "frame": self.timer.frames, "t_ns": now_ns()}))
+
     def submit(self, fn: Callable[[], object], wait: float | None = None) -> bool:
         """Run ``fn()`` in the loop thread at the next frame boundary; optionally wait ``wait`` s for it.
 
@@ -236,6 +246,7 @@ class RtcLoop:
             if pre is not None:
                 self.pre = pre
             log.info("engine switched to %s at frame %d", self.engine_label, self.timer.frames)
+            self.emit("event", kind="swap", engine=self.engine_label)
         while self._pending:
             fn, done = self._pending.popleft()
             try:
@@ -250,6 +261,7 @@ class RtcLoop:
         self.controller.loop_off()
         self.last_trip = reason
         self.safety.record(self.timer.frames, reason)
+        self.emit("event", kind="trip", reason=reason)
         if self.cfg.safety.on_trip == "zero":
             self.controller.zero()
             self.dm.zero_loop()
@@ -258,6 +270,7 @@ class RtcLoop:
         if self.fallback is None or self.engine is self.fallback[0]:
             return
         log.warning("switching to the fallback engine %s (%s)", self.fallback[2], reason)
+        self.emit("event", kind="fallback", engine=self.fallback[2], reason=reason)
         self.engine, pre, self.engine_label = self.fallback
         if pre is not None:
             self.pre = pre
@@ -332,6 +345,13 @@ class RtcLoop:
         self._last_wake = t_wake
         self.timer.record(t_wake - wt, t_pre - t_wake, t_inf - t_pre, t_ctl - t_inf, t_post - t_ctl,
                           t_aux - t_post, t_post - wt, period)
+        timing = self.streams.get("timing")
+        if timing is not None:  # this frame's stage times, for the recorder (off the latency path)
+            tv = self.timing_us
+            tv[0], tv[1], tv[2], tv[3] = t_wake - wt, t_pre - t_wake, t_inf - t_pre, t_ctl - t_inf
+            tv[4], tv[5], tv[6], tv[7] = t_post - t_ctl, t_aux - t_post, t_post - wt, period
+            tv *= 1e-3
+            timing.write(tv, atime=frame.atime_ns, trigger=trigger)
         self.last_cnt0 = frame.cnt0
         return True
 

@@ -171,9 +171,24 @@ class ControlServer:
                 except zmq.ZMQError:
                     continue
                 self._rep.send(self.handle(data))
-            if self._pub is not None and time.monotonic() >= next_pub:
-                next_pub = time.monotonic() + period
-                self._publish()
+            if self._pub is not None:
+                self._publish_events()
+                if time.monotonic() >= next_pub:
+                    next_pub = time.monotonic() + period
+                    self._publish()
+
+    def _publish_events(self) -> None:
+        """Send the loop's queued parameter changes and events (topics ``param``, ``event``) as they come."""
+        events = self.loop.events
+        while events:
+            topic, data = events.popleft()
+            try:
+                self._pub.send_multipart([topic.encode(), pack(data)], zmq.NOBLOCK)
+                self.published += 1
+            except zmq.Again:
+                pass  # a stuck subscriber: events are also in the daemon log
+            except (TypeError, ValueError):
+                log.exception("event %s not encodable; dropped (it is in the log)", topic)
 
     def _publish(self) -> None:
         try:

@@ -200,3 +200,44 @@ def test_ctl_telemetry_prints_snapshots(daemon, capsys):
                      "--count", "2"]) == 0
     lines = capsys.readouterr().out.strip().splitlines()
     assert len(lines) == 2 and lines[0].startswith("[frame ") and "Hz]" in lines[0]
+
+
+def test_parameter_changes_and_events_are_published_for_the_recorder(daemon):
+    loop, call, cfg = daemon
+    sub = zmq.Context.instance().socket(zmq.SUB)
+    sub.setsockopt(zmq.SUBSCRIBE, b"param")
+    sub.setsockopt(zmq.SUBSCRIBE, b"event")
+    sub.setsockopt(zmq.RCVTIMEO, 5000)
+    sub.setsockopt(zmq.LINGER, 0)
+    sub.connect(cfg.control.telemetry_endpoint)
+    time.sleep(0.3)  # let the subscription reach the publisher (ZeroMQ's slow joiner)
+    try:
+        assert call({"cmd": "set", "name": "gain", "value": 0.25})["ok"]
+        assert call({"cmd": "zero"})["ok"]
+        got = {}
+        while len(got) < 2:
+            topic, payload = sub.recv_multipart()
+            got[topic] = unpack(payload)
+        assert got[b"param"]["name"] == "gain" and got[b"param"]["new"] == 0.25
+        assert got[b"param"]["old"] == pytest.approx(cfg.controller.gain) and got[b"param"]["frame"] >= 0
+        assert got[b"event"]["kind"] == "zero"
+    finally:
+        sub.close()
+
+
+def test_timing_stream_carries_each_frames_stage_times(daemon):
+    from streams import Stream
+
+    from rtc.timing import STAGES
+
+    loop, call, cfg = daemon
+    timing = Stream.open(loop.name(cfg.outputs.timing))
+    try:
+        assert timing.shape == (len(STAGES),)
+        assert _wait(lambda: timing.cnt0 > 3)
+        frame = timing.reader().read(timeout=5)
+        t = dict(zip(STAGES, frame.data))
+        assert t["total"] > 0 and t["total"] >= t["preprocess"] + t["inference"]
+        assert frame.trigger_cnt0 > 0  # linked to the camera frame that made it
+    finally:
+        timing.close()
