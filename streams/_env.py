@@ -1,0 +1,84 @@
+"""What the host provides to streams: the stream directory, the ISIO clock, and process liveness.
+
+Directory: ``$MILK_SHM_DIR`` -> ``/milk/shm`` -> ``/tmp``, as the C library resolves it (but re-read at each call,
+not cached per process, so tests and tools can switch directories). Clock: ``CLOCK_ISIO`` = ``CLOCK_TAI`` where
+the platform defines it (ImageStreamIO since 2023-05), else ``CLOCK_REALTIME``. TAI equals REALTIME unless the
+kernel's TAI offset is configured (then it is 37 s ahead): compare stream times with :func:`now_ns`, never with
+:func:`time.time`.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import re
+import time
+from pathlib import Path
+
+from .errors import StreamValueError
+
+log = logging.getLogger(__name__)
+
+SUFFIX = ".im.shm"
+DEFAULT_DIR = "/milk/shm"
+_NAME_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.+-]{0,78}$")
+
+CLOCK_ISIO: int = getattr(time, "CLOCK_TAI", time.CLOCK_REALTIME)
+CLOCK_ISIO_NAME = "CLOCK_TAI" if hasattr(time, "CLOCK_TAI") else "CLOCK_REALTIME"
+
+_warned: set[str] = set()
+
+
+def shm_dir() -> Path:
+    """Return the stream directory: ``$MILK_SHM_DIR`` if it is a directory, else ``/milk/shm``, else ``/tmp``."""
+    env = os.environ.get("MILK_SHM_DIR")
+    if env:
+        if os.path.isdir(env):
+            return Path(env)
+        if env not in _warned:  # the C library warns and falls back too
+            _warned.add(env)
+            log.warning("MILK_SHM_DIR=%s is not a directory; falling back to %s or /tmp", env, DEFAULT_DIR)
+    if os.path.isdir(DEFAULT_DIR):
+        return Path(DEFAULT_DIR)
+    return Path("/tmp")
+
+
+def check_name(name: str) -> str:
+    """Validate a stream name (1-79 characters, letters, digits, ``_ . + -``, no leading dot) and return it.
+
+    Raises
+    ------
+    StreamValueError
+        If the name cannot be an ISIO stream name (the metadata field is 80 bytes with its NUL).
+    """
+    if not isinstance(name, str) or not _NAME_RE.match(name):
+        raise StreamValueError(f"bad stream name {name!r}: use 1-79 characters from [A-Za-z0-9_.+-], "
+                               "not starting with '.' (e.g. 'dm00disp')")
+    return name
+
+
+def stream_path(name: str) -> Path:
+    """Return ``<shm_dir()>/<name>.im.shm``."""
+    return shm_dir() / f"{check_name(name)}{SUFFIX}"
+
+
+def now_ns() -> int:
+    """Current ``CLOCK_ISIO`` time (TAI where defined) in integer nanoseconds."""
+    return time.clock_gettime_ns(CLOCK_ISIO)
+
+
+def pid_alive(pid: int) -> bool:
+    """True if a process ``pid`` exists (``kill(pid, 0)``; EPERM counts as alive). PIDs <= 0 are not alive."""
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    try:  # an exited but unreaped child still answers kill(); its state letter is Z
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            return f.read().rsplit(b")", 1)[1].split()[0] != b"Z"
+    except (OSError, IndexError):
+        return True

@@ -1,0 +1,115 @@
+"""Semaphore slot claiming for readers (``semReadPID``), atomic across processes.
+
+Each reader must wait on its own semaphore: two waiters on one ``sem_t`` split the writer's posts. The C
+library picks a slot without any lock (two readers starting together can pick the same one); here the
+pick-and-write happens under one host-wide posix_ipc named semaphore used as a mutex. The claim takes
+microseconds, so a lock held for over :data:`LOCK_TIMEOUT_S` means its holder died inside the critical
+section: we then take it over (and log it) instead of blocking every future reader.
+
+Slot rules, like ``ImageStreamIO_getsemwaitindex``: a slot is free when its PID is 0 or -1 (never used), or
+names a dead process. Unlike C, a process may hold several readers (one slot each, tracked in this process),
+and a closed reader gives its slot back (PID 0).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+
+import numpy as np
+import posix_ipc
+
+from ._env import pid_alive
+from .errors import StreamBusyError
+
+log = logging.getLogger(__name__)
+
+LOCK_NAME = "/rtc_streams_slotlock"
+LOCK_TIMEOUT_S = 2.0
+
+_lock: posix_ipc.Semaphore | None = None
+_thread_lock = threading.Lock()
+# (device, inode, slot) claimed by readers of this process
+_mine: set[tuple[int, int, int]] = set()
+
+
+def _host_lock() -> posix_ipc.Semaphore | None:
+    global _lock
+    if _lock is None:
+        try:
+            _lock = posix_ipc.Semaphore(LOCK_NAME, posix_ipc.O_CREAT, mode=0o666, initial_value=1)
+        except posix_ipc.PermissionsError:
+            # created by another user under a restrictive umask: claim without it, as the C library does
+            log.warning("cannot open slot lock %s (permissions); claiming reader slots without it", LOCK_NAME)
+            return None
+    return _lock
+
+
+def claim(read_pids: np.ndarray, file_id: tuple[int, int], stream: str, preferred: int = -1) -> int:
+    """Claim a free semaphore slot for a reader of this process and write our PID into it.
+
+    Parameters
+    ----------
+    read_pids : numpy.ndarray of int32
+        Zero-copy view of the stream's ``semReadPID`` section.
+    file_id : (int, int)
+        (st_dev, st_ino) of the open file, to track this process's slots.
+    stream : str
+        Stream name for the error message.
+    preferred : int
+        Slot to try first, if free (-1: none).
+
+    Returns
+    -------
+    int
+        The claimed slot index.
+
+    Raises
+    ------
+    StreamBusyError
+        Every slot is held by a live process (the 11th reader of a 10-semaphore stream).
+    """
+    pid = os.getpid()
+    with _thread_lock:
+        lock = _host_lock()
+        try:
+            if lock is not None:
+                lock.acquire(LOCK_TIMEOUT_S)
+        except posix_ipc.BusyError:
+            log.warning("stream slot lock %s held for over %.1f s (holder died?); taking it over",
+                        LOCK_NAME, LOCK_TIMEOUT_S)
+        try:
+            def free(i: int) -> bool:
+                p = int(read_pids[i])
+                if p in (0, -1):
+                    return True
+                if p == pid:  # ours, but free unless another reader object of this process holds it
+                    return (file_id[0], file_id[1], i) not in _mine
+                return not pid_alive(p)
+
+            order = ([preferred] if 0 <= preferred < len(read_pids) else []) + list(range(len(read_pids)))
+            for i in order:
+                if free(i):
+                    read_pids[i] = pid
+                    _mine.add((file_id[0], file_id[1], i))
+                    return i
+        finally:
+            if lock is not None:
+                lock.release()
+    holders = sorted({int(p) for p in read_pids})
+    raise StreamBusyError(f"stream {stream!r}: all {len(read_pids)} semaphore slots have live readers "
+                          f"(PIDs {holders}); close a reader, or re-create the stream with a larger nb_sem")
+
+
+def release(read_pids: np.ndarray | None, file_id: tuple[int, int], slot: int) -> None:
+    """Give a slot back (PID 0) if this process still holds it."""
+    with _thread_lock:
+        _mine.discard((file_id[0], file_id[1], slot))
+        if read_pids is not None and int(read_pids[slot]) == os.getpid():
+            read_pids[slot] = 0
+
+
+def readers(read_pids: np.ndarray) -> list[int]:
+    """PIDs of live readers registered in the stream (for ``rtc streams list``)."""
+    return [int(p) for p in read_pids if p > 0 and pid_alive(int(p))]

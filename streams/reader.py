@@ -1,0 +1,369 @@
+"""``StreamReader`` and ``Frame``: the consumer side of a stream (daemon, recorder, DM, tools).
+
+A reader claims its own semaphore slot (``semReadPID``), drains stale posts, then waits for frames with
+``sem_timedwait`` (GIL released) in slices of at most :data:`SLICE_S`; between slices it checks the file's
+inode (a re-created stream is reopened transparently) and the writer's health (a writer that died with
+``write == 1`` raises :class:`StreamBrokenError`, never an endless wait). ``cnt0`` is the truth and posts are
+only wake-ups: a frame is new when ``cnt0`` differs from the last one returned, and frames skipped in between
+are counted as missed. Copies are consistent by a seqlock on ``write`` and ``cnt0``.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import _sem, _slots
+from ._env import pid_alive
+from ._layout import NotReadyError
+from .errors import (StreamBrokenError, StreamClosedError, StreamNotFoundError, StreamValueError,
+                     WouldBlock)
+from .stream import Stream
+
+SLICE_S = 0.1  # longest single sem_timedwait: bounds how late a re-creation or a dead writer is noticed
+PYMILK_GRACE_S = 0.0002  # pyMilk bumps cnt0 just after clearing write: watch for it this long after a wake
+
+
+_CNT0, _CNT1, _ATIME, _WTIME, _WRITE = 33, 34, 23, 25, 288  # indices into Stream._mdq / Stream._mdb
+_TR_INODE, _TR_CNT0 = 1, 7  # indices into Stream._trq (streamproctrace[0] as uint64 words)
+_NS = 1_000_000_000
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One consistent frame.
+
+    Attributes
+    ----------
+    data : numpy.ndarray
+        The pixels (the ``out`` array when one was given).
+    cnt0 : int
+        Frame counter of this frame.
+    cnt1 : int
+        ``cnt1`` at the time of the frame.
+    atime_ns, writetime_ns : int
+        Acquisition and write times, CLOCK_ISIO (TAI where defined) nanoseconds.
+    missed : int
+        Frames written since the previous frame this reader returned, and skipped.
+    trigger_cnt0, trigger_inode : int
+        From ``streamproctrace[0]``: ``cnt0`` and inode of the input frame that triggered this write (0 if the
+        writer did not record one).
+    """
+
+    data: np.ndarray
+    cnt0: int
+    cnt1: int
+    atime_ns: int
+    writetime_ns: int
+    missed: int
+    trigger_cnt0: int
+    trigger_inode: int
+
+
+_new = object.__new__
+
+
+def _frame(data: np.ndarray, cnt0: int, cnt1: int, atime_ns: int, writetime_ns: int, missed: int,
+           trigger_cnt0: int, trigger_inode: int) -> Frame:
+    """Build a Frame without the frozen-dataclass ``__init__`` (about 3x cheaper: this is the hot path)."""
+    f = _new(Frame)
+    d = f.__dict__
+    d["data"] = data
+    d["cnt0"] = cnt0
+    d["cnt1"] = cnt1
+    d["atime_ns"] = atime_ns
+    d["writetime_ns"] = writetime_ns
+    d["missed"] = missed
+    d["trigger_cnt0"] = trigger_cnt0
+    d["trigger_inode"] = trigger_inode
+    return f
+
+
+class StreamReader:
+    """Reader of one stream, with its own semaphore slot.
+
+    Parameters
+    ----------
+    stream : str or Stream
+        Stream name (opened, and closed with the reader) or an open :class:`Stream` (left open).
+    sem_index : int
+        Preferred semaphore slot (-1: first free).
+    open_timeout : float or None
+        Seconds to wait for the stream to appear when a name is given.
+    every_frame : bool
+        When the stream has a fast circular buffer written by this library (``CircBuff_md`` filled), return
+        frames one by one from it when the reader fell behind, instead of skipping to the newest; only frames
+        that already left the buffer count as missed (recorders want this). Catch-up frames carry no trigger.
+
+    Raises
+    ------
+    StreamBusyError
+        Every semaphore slot has a live reader.
+    StreamNotFoundError, StreamFormatError
+        As :meth:`Stream.open`.
+    """
+
+    def __init__(self, stream: str | Stream, *, sem_index: int = -1, open_timeout: float | None = None,
+                 every_frame: bool = False) -> None:
+        if isinstance(stream, Stream):
+            self._s, self._owns = stream, False
+        else:
+            self._s, self._owns = Stream.open(stream, timeout=open_timeout), True
+        self.name = self._s.name
+        self.missed_frames = 0
+        self.torn_retries = 0
+        self.reopens = 0
+        self.caught_up = 0  # frames returned from the circular buffer (every_frame)
+        self._every = every_frame
+        self._out_ok: np.ndarray | None = None
+        self._closed = False
+        try:
+            self._attach(sem_index)
+        except BaseException:
+            if self._owns:
+                self._s.close()
+            raise
+        self._last = self._s.cnt0  # the first read waits for the next frame
+
+    def _attach(self, preferred: int) -> None:
+        s = self._s
+        self.sem_index = _slots.claim(s._read_pids, s._file_id, self.name, preferred)
+        self._waiter = _sem.Waiter(s._sem_addrs[self.sem_index])
+        self._addr = s._sem_addrs[self.sem_index]
+        _sem.sem_flush(self._addr)
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def stream(self) -> Stream:
+        """The mapped stream (replaced after a re-creation)."""
+        return self._s
+
+    @property
+    def array(self) -> np.ndarray:
+        """Zero-copy view of the data (consistent only if ``cnt0`` and ``write`` are checked around its use)."""
+        return self._s.array
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return self._s.shape
+
+    @property
+    def dtype(self) -> np.dtype:
+        return self._s.dtype
+
+    @property
+    def last_cnt0(self) -> int:
+        """``cnt0`` of the last frame returned (or seen at start)."""
+        return self._last
+
+    # ------------------------------------------------------------------ reading
+    def read(self, timeout: float | None = 1.0, out: np.ndarray | None = None) -> Frame:
+        """Wait for a new frame and return a consistent copy.
+
+        Parameters
+        ----------
+        timeout : float or None
+            Seconds to wait; None waits until a frame comes (still noticing re-creation and dead writers).
+        out : numpy.ndarray, optional
+            Preallocated array of the stream's shape and dtype to copy into (no allocation).
+
+        Raises
+        ------
+        TimeoutError
+            No new frame within ``timeout``.
+        StreamBrokenError
+            Writer died mid-write, or the stream was re-created with another shape/dtype.
+        StreamClosedError
+            The reader was closed.
+        """
+        deadline = None if timeout is None else time.monotonic() + timeout
+        self._wait_new(deadline, timeout)
+        return self._take(out, deadline)
+
+    def read_nowait(self, out: np.ndarray | None = None) -> Frame:
+        """Return the newest frame if one is new since the last read, else raise :class:`WouldBlock`."""
+        md = self._live()
+        if md.cnt0 == self._last:
+            self._check_health()
+            raise WouldBlock(f"stream {self.name!r}: no new frame since cnt0={self._last}")
+        _sem.sem_flush(self._addr)
+        return self._take(out, time.monotonic() + SLICE_S)
+
+    def wait(self, timeout: float | None = 1.0) -> int:
+        """Wait for a new frame without copying it; return its ``cnt0`` (then read :attr:`array` zero-copy)."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        self._wait_new(deadline, timeout)
+        c = self._s._md.cnt0
+        self._count(c)
+        return c
+
+    def _live(self):  # noqa: ANN202 - returns the ctypes Metadata
+        if self._closed:
+            raise StreamClosedError(f"reader of {self.name!r} is closed; create a new one")
+        return self._s._live()
+
+    def _count(self, c: int) -> int:
+        missed = max(0, c - self._last - 1)
+        self.missed_frames += missed
+        self._last = c
+        return missed
+
+    def _wait_new(self, deadline: float | None, timeout: float | None) -> None:
+        """Return once ``cnt0`` differs from the last frame returned."""
+        waited = False
+        while True:
+            md = self._live()
+            q = self._s._mdq
+            if q[_CNT0] != self._last:
+                # posts for frames we are about to take would cause spurious wakes later
+                if not waited and self._s._semvals[8 * self.sem_index]:
+                    _sem.sem_flush(self._addr)
+                return
+            left = SLICE_S if deadline is None else deadline - time.monotonic()
+            if left <= 0:
+                self._check_health()
+                raise TimeoutError(self._timeout_message(timeout))
+            waited = True
+            if self._waiter.wait(min(left, SLICE_S)):
+                if q[_CNT0] != self._last:  # the usual wake: straight back to the caller
+                    return
+                self._after_empty_wake(md, deadline)
+            else:
+                self._check_health()
+
+    def _after_empty_wake(self, md, deadline: float | None) -> None:  # noqa: ANN001
+        """A post came but cnt0 did not move. With ``write == 0`` it is a stale post (of a frame already taken):
+        wait again. With ``write == 1`` it is a writer that posts before it finishes (pyMilk's ``write()`` posts,
+        then clears ``write``, then bumps cnt0): wait for it to finish, then briefly for cnt0 to move."""
+        if not md.write:
+            return
+        self._await_write_clear(md, deadline)
+        end = time.monotonic() + PYMILK_GRACE_S
+        while md.cnt0 == self._last and time.monotonic() < end:
+            pass
+
+    def _await_write_clear(self, md, deadline: float | None) -> None:  # noqa: ANN001
+        """Spin (yielding, then sleeping) until ``write == 0``; a dead writer raises StreamBrokenError."""
+        t0 = time.monotonic()
+        while md.write:
+            now = time.monotonic()
+            if now - t0 > 0.001:
+                self._check_health()
+                if deadline is not None and now > deadline:
+                    raise TimeoutError(f"stream {self.name!r}: writer PID {self._s.writer_pid()} kept write=1 "
+                                       f"for {now - t0:.3f} s")
+                time.sleep(0.0002)
+            else:
+                os.sched_yield()
+
+    def _take(self, out: np.ndarray | None, deadline: float | None) -> Frame:
+        s = self._s
+        if out is None:
+            out = np.empty(s.shape, s.dtype)
+        elif out is not self._out_ok:  # checked once per caller buffer, not per frame
+            if out.shape != s.shape or out.dtype != s.dtype:
+                raise StreamValueError(f"stream {self.name!r}: out array {out.shape} {out.dtype} must be "
+                                       f"{s.shape} {s.dtype}")
+            self._out_ok = out
+        src, q, b, trq = s.array, s._mdq, s._mdb, s._trq
+        catch_up = self._every and s._cb is not None
+        while True:
+            if b[_WRITE]:
+                self._await_write_clear(s._md, deadline)
+            c = q[_CNT0]
+            if catch_up and c > self._last + 1:  # fell behind (or lost a copy to a newer frame)
+                frame = self._take_cb(out, c)
+                if frame is not None:
+                    return frame
+            np.copyto(out, src)
+            cnt1, at, wt = q[_CNT1], q[_ATIME] * _NS + q[_ATIME + 1], q[_WTIME] * _NS + q[_WTIME + 1]
+            tc, ti = trq[_TR_CNT0], trq[_TR_INODE]
+            if not b[_WRITE] and q[_CNT0] == c:
+                break
+            self.torn_retries += 1  # the writer overwrote the frame during our copy: copy again
+        missed = c - self._last - 1 if c > self._last + 1 else 0  # _count(), inlined: this is the hot path
+        self.missed_frames += missed
+        self._last = c
+        return _frame(out, c, cnt1, at, wt, missed, tc, ti)
+
+    def _take_cb(self, out: np.ndarray, newest: int) -> Frame | None:
+        """Copy the oldest unread frame still in the circular buffer, if untouched; else None."""
+        s = self._s
+        n = s.layout.cbsize
+        c = max(self._last + 1, newest - n + 1)
+        # Every update advances CBindex by one from 0, so update c sits in slot c % n; the slot's own cnt0
+        # confirms it (reading CBindex and cnt0 separately would race the writer).
+        slot = c % n
+        cm = s._cb_md[slot]
+        if cm.cnt0 != c:  # not written by us (C leaves CircBuff_md zero) or already overwritten
+            return None
+        np.copyto(out, s._cb[slot])
+        cnt1, at, wt = cm.cnt1, cm.atime.ns(), cm.writetime.ns()
+        if cm.cnt0 != c:  # the writer lapped us during the copy (it clears cnt0 before overwriting)
+            self.torn_retries += 1
+            return None
+        self.caught_up += 1
+        return _frame(out, c, cnt1, at, wt, self._count(c), 0, 0)
+
+    # ------------------------------------------------------------------ health: re-creation, dead writer
+    def _check_health(self) -> None:
+        s = self._s
+        md = self._live()
+        try:
+            st = os.stat(s.path)
+            if (st.st_dev, st.st_ino) != s._file_id:
+                self._reopen()
+                return
+        except FileNotFoundError:
+            pass  # removed and not yet re-created: keep waiting
+        if md.write and not pid_alive(s.writer_pid()):
+            raise StreamBrokenError(f"stream {self.name!r}: writer PID {s.writer_pid()} died in the middle of a "
+                                    f"write (write=1, cnt0={md.cnt0}); restart the writer, which re-creates it")
+
+    def _reopen(self) -> None:
+        try:
+            new = Stream.open(self.name)
+        except (StreamNotFoundError, NotReadyError):
+            return  # the new file is not ready yet: try again at the next slice
+        old = self._s
+        if (new.shape, new.dtype) != (old.shape, old.dtype):
+            new.close()
+            raise StreamBrokenError(f"stream {self.name!r} was re-created as {new.shape} {new.dtype} (was "
+                                    f"{old.shape} {old.dtype}); open a new reader")
+        _slots.release(old._read_pids, old._file_id, self.sem_index)
+        if self._owns:
+            old.close()
+        self._s, self._owns = new, True
+        self._attach(self.sem_index)
+        self._last = 0  # every frame of the new file is new
+        self.reopens += 1
+
+    def _timeout_message(self, timeout: float | None) -> str:
+        s = self._s
+        wp = s.writer_pid()
+        who = f"writer PID {wp} is running" if pid_alive(wp) else f"writer PID {wp} is not running"
+        return f"stream {self.name!r}: no new frame within {timeout} s (cnt0={s._md.cnt0}; {who})"
+
+    # ------------------------------------------------------------------ lifetime
+    def close(self) -> None:
+        """Give the semaphore slot back and close the stream if this reader opened it."""
+        if self._closed:
+            return
+        self._closed = True
+        s = self._s
+        if not s.closed:
+            _slots.release(s._read_pids, s._file_id, self.sem_index)
+        if self._owns:
+            s.close()
+
+    def __enter__(self) -> StreamReader:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"StreamReader({self.name!r}, sem_index={self.sem_index}, last_cnt0={self._last})"

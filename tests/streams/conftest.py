@@ -1,0 +1,40 @@
+"""Fixtures for the streams tests: a private MILK_SHM_DIR per test, and unique stream names."""
+
+from __future__ import annotations
+
+import itertools
+import os
+import shutil
+from pathlib import Path
+
+import pytest
+
+REFERENCE_DIR = Path(__file__).resolve().parents[3] / "shared" / "isio_reference"
+_counter = itertools.count()
+
+
+@pytest.fixture
+def shm(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """A fresh stream directory, exported as MILK_SHM_DIR (spawned children inherit it)."""
+    d = tmp_path / "shm"
+    d.mkdir()
+    monkeypatch.setenv("MILK_SHM_DIR", str(d))
+    return d
+
+
+@pytest.fixture
+def name() -> str:
+    """A unique stream name."""
+    return f"t{os.getpid()}_{next(_counter)}"
+
+
+@pytest.fixture
+def reference(shm: Path) -> Path:
+    """The ImageStreamIO reference files, copied (writable) into the test's stream directory."""
+    if not REFERENCE_DIR.is_dir():
+        pytest.skip(f"reference files not found at {REFERENCE_DIR}")
+    for f in REFERENCE_DIR.glob("*.im.shm"):
+        dst = shm / f.name
+        shutil.copyfile(f, dst)
+        dst.chmod(0o644)
+    return shm
