@@ -168,7 +168,7 @@ def _wait_for(path: Path, proc: subprocess.Popen, timeout: float) -> None:
     deadline = time.monotonic() + timeout
     while not path.exists():
         if proc.poll() is not None:
-            raise RuntimeError(f"daemon exited early with code {proc.returncode} (see its log)")
+            raise RuntimeError(f"{proc.args[3]} exited early with code {proc.returncode} (see its log)")
         if time.monotonic() > deadline:
             raise TimeoutError(f"{path.name} did not appear within {timeout:g} s")
         time.sleep(0.05)
@@ -205,12 +205,13 @@ def run_case(case: Case, *, frames: int, seed: int, magnitude: float, out: Path,
     stop = threading.Event()
     follower = threading.Thread(target=_follow_science, args=(stop, res, frames // 3), daemon=True)
     with open(case_dir / "daemon.log", "w") as dlog, open(case_dir / "sim.log", "w") as slog:
-        daemon = subprocess.Popen(_python_rtc("run", str(cfg)), env=env, stdout=dlog, stderr=subprocess.STDOUT,
-                                  cwd=REPO)
-        sim = None
+        # the bench first (it creates the camera and DM streams and waits for a reader), then the daemon
+        sim = subprocess.Popen(_python_rtc(*sim_args), env=env, stdout=slog, stderr=subprocess.STDOUT, cwd=REPO)
+        daemon = None
         try:
-            _wait_for(shm / "dm00disp.im.shm", daemon, 120)
-            sim = subprocess.Popen(_python_rtc(*sim_args), env=env, stdout=slog, stderr=subprocess.STDOUT, cwd=REPO)
+            _wait_for(shm / "camwfs.im.shm", sim, 120)
+            daemon = subprocess.Popen(_python_rtc("run", str(cfg)), env=env, stdout=dlog, stderr=subprocess.STDOUT,
+                                      cwd=REPO)
             follower.start()
             _progress(case.label, sim, res, frames, timeout)
             try:
@@ -220,9 +221,9 @@ def run_case(case: Case, *, frames: int, seed: int, magnitude: float, out: Path,
                 print(f"  ({case.label}) daemon did not answer: {exc}", file=sys.stderr)
         finally:
             stop.set()
-            if sim is not None:
-                res.sim_returncode = _stop(sim)
-            res.daemon_returncode = _stop(daemon)
+            res.sim_returncode = _stop(sim)
+            if daemon is not None:
+                res.daemon_returncode = _stop(daemon)
             if follower.is_alive():
                 follower.join(5)
             shutil.rmtree(shm, ignore_errors=True)
@@ -295,9 +296,9 @@ def _figures(out: Path, results: list[CaseResult], ol: dict) -> list[str]:
     written = []
     fig, ax = plt.subplots(figsize=(7, 4))
     ax.plot(ol["frames"], ol["strehl"], color="0.6", lw=1, label="open loop")
-    for res in results:
-        ax.plot(res.frames, res.strehl, lw=1, label=f"{res.label} (short exposure)")
-        ax.plot(res.frames, res.strehl_long, lw=2, ls="--", label=f"{res.label} (long exposure)")
+    for res, colour in zip(results, ("tab:blue", "tab:red", "tab:green")):
+        ax.plot(res.frames, res.strehl, lw=1, color=colour, label=f"{res.label} (short exposure)")
+        ax.plot(res.frames, res.strehl_long, lw=2, ls="--", color=colour, label=f"{res.label} (long exposure)")
     ax.set_xlabel("frame (2 kHz)")
     ax.set_ylabel("Strehl at 1.6 µm")
     ax.set_ylim(0, 1)

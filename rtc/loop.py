@@ -191,7 +191,8 @@ class RtcLoop:
             name = f"{cfg.dm.prefix}{k:02d}"
             chans.append(mk(name, shape) if k == cfg.dm.loop_channel else self._open_or_create(name, shape))
         self.streams.update({f"dm{k:02d}": s for k, s in enumerate(chans)})
-        self.streams["dm"] = mk(cfg.dm.prefix, shape)
+        # the combined stream is what the DM driver reads: if the driver (or the simulator) made it, open it
+        self.streams["dm"] = self._open_or_create(cfg.dm.prefix, shape)
         loop_ch = chans[cfg.dm.loop_channel]
         others = [s for k, s in enumerate(chans) if k != cfg.dm.loop_channel]
         self.dm = DmCombiner(loop_ch, others, self.streams["dm"])
@@ -201,7 +202,8 @@ class RtcLoop:
         self.reader = src.reader()
 
     def _open_or_create(self, name: str, shape: tuple) -> Stream:
-        # operators' channels (flat, offsets): never replace a valid one (that would lose the flat)
+        # operators' channels (flat, offsets) and the DM driver's combined stream: never replace a valid one
+        # (that would lose the flat, or orphan the driver's reader)
         try:
             s = Stream.open(name)
         except StreamError:
