@@ -77,6 +77,11 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gain-linear", type=float, default=0.5, help="integrator gain, linear case (default 0.5)")
     p.add_argument("--only", choices=("cnn", "linear"), help="run one case only")
     p.add_argument("--timeout", type=float, default=600.0, help="seconds allowed per case (default 600)")
+    p.add_argument("--record", action="store_true",
+                   help="record each case's session (rtc record) into OUT/<case>/session")
+    p.add_argument("--hil", action="store_true",
+                   help="record, then replay each session through a fresh daemon and check its outputs "
+                        "(HIL regression; implies --record)")
     return p
 
 
@@ -98,7 +103,7 @@ def _engine_basis_id(path: Path) -> str:
     return load_engine(str(path), provider="cpu").metadata.basis_id
 
 
-def _loop_config(path: Path, case: Case, m2c: Path, shm: Path) -> tuple[Path, str]:
+def _loop_config(path: Path, case: Case, m2c: Path, shm: Path, telemetry: str) -> tuple[Path, str]:
     endpoint = f"ipc://{shm}/ctl.sock"
     path.write_text(f"""# written by rtc demo for the {case.label} case
 name = "aol0"
@@ -124,7 +129,7 @@ max_saturated = 200
 trip_on_timeout = false
 [control]
 endpoint = "{endpoint}"
-telemetry_endpoint = ""
+telemetry_endpoint = "{telemetry}"
 """)
     return path, endpoint
 
@@ -185,8 +190,12 @@ def _stop(proc: subprocess.Popen, timeout: float = 20.0) -> int:
     return proc.returncode
 
 
-def run_case(case: Case, *, frames: int, seed: int, magnitude: float, out: Path, timeout: float) -> CaseResult:
-    """Run one closed-loop case in a private stream directory; every process it starts is stopped."""
+def run_case(case: Case, *, frames: int, seed: int, magnitude: float, out: Path, timeout: float,
+             record: bool = False) -> CaseResult:
+    """Run one closed-loop case in a private stream directory; every process it starts is stopped.
+
+    With ``record``, ``rtc record`` writes the session to ``out/<label>/session`` (for :mod:`rtc.demo_hil`).
+    """
     from rtc.ctl import request
 
     res = CaseResult(case.label)
@@ -197,14 +206,17 @@ def run_case(case: Case, *, frames: int, seed: int, magnitude: float, out: Path,
     case_dir.mkdir(parents=True, exist_ok=True)
     m2c = case_dir / "m2c.npz"
     _write_m2c(m2c, _engine_basis_id(case.engine))
-    cfg, endpoint = _loop_config(case_dir / "loop.toml", case, m2c, shm)
+    telemetry = f"ipc://{shm}/telemetry.sock" if record else ""
+    cfg, endpoint = _loop_config(case_dir / "loop.toml", case, m2c, shm, telemetry)
     sim_args = ["sim", "small", "--clock", "lockstep", "--seed", str(seed), "--magnitude", str(magnitude),
-                "--frames", str(frames), "--wait-reader", "120",
+                "--frames", str(frames), "--wait-reader", "120", "--readers", "2" if record else "1",
                 "--modulated" if case.modulated else "--unmodulated"]
     t0 = time.monotonic()
     stop = threading.Event()
     follower = threading.Thread(target=_follow_science, args=(stop, res, frames // 3), daemon=True)
-    with open(case_dir / "daemon.log", "w") as dlog, open(case_dir / "sim.log", "w") as slog:
+    recorder = None
+    with open(case_dir / "daemon.log", "w") as dlog, open(case_dir / "sim.log", "w") as slog, \
+            open(case_dir / "record.log", "w") as rlog:
         # the bench first (it creates the camera and DM streams and waits for a reader), then the daemon
         sim = subprocess.Popen(_python_rtc(*sim_args), env=env, stdout=slog, stderr=subprocess.STDOUT, cwd=REPO)
         daemon = None
@@ -212,6 +224,13 @@ def run_case(case: Case, *, frames: int, seed: int, magnitude: float, out: Path,
             _wait_for(shm / "camwfs.im.shm", sim, 120)
             daemon = subprocess.Popen(_python_rtc("run", str(cfg)), env=env, stdout=dlog, stderr=subprocess.STDOUT,
                                       cwd=REPO)
+            if record:
+                from rtc.demo_hil import recorder_command
+
+                session = case_dir / "session"
+                shutil.rmtree(session, ignore_errors=True)
+                recorder = subprocess.Popen(recorder_command(session, telemetry), env=env, stdout=rlog,
+                                            stderr=subprocess.STDOUT, cwd=REPO)
             follower.start()
             _progress(case.label, sim, res, frames, timeout)
             try:
@@ -222,6 +241,8 @@ def run_case(case: Case, *, frames: int, seed: int, magnitude: float, out: Path,
         finally:
             stop.set()
             res.sim_returncode = _stop(sim)
+            if recorder is not None:
+                _stop(recorder)
             if daemon is not None:
                 res.daemon_returncode = _stop(daemon)
             if follower.is_alive():
@@ -360,7 +381,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"- {case.label}: engine {case.engine.name}, gain {case.gain:g}", file=sys.stderr)
         try:
             res = run_case(case, frames=args.frames, seed=args.seed, magnitude=args.magnitude, out=out,
-                           timeout=args.timeout)
+                           timeout=args.timeout, record=args.record or args.hil)
         except (RuntimeError, TimeoutError) as exc:
             print(f"rtc demo: {case.label} failed: {exc} (logs in {out / case.label})", file=sys.stderr)
             return 1
@@ -384,4 +405,18 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\nStrehl short = median instantaneous Strehl after the first third; long = peak of the settled "
           f"long-exposure PSF; latency = camera frame post -> DM post inside the daemon.")
     print(f"wrote {out / 'summary.json'}" + "".join(f", {f}" for f in figures))
+    if args.hil:
+        return _hil(out, cases)
     return 0
+
+
+def _hil(out: Path, cases: list[Case]) -> int:
+    from rtc.demo_hil import hil_check
+
+    ok = True
+    for case in cases:
+        case_dir = out / case.label
+        for r in hil_check(case_dir / "session", case_dir / "loop.toml", case_dir):
+            print(f"\nHIL {case.label} {r['stream']}:\n{r['text']}")
+            ok = ok and r["returncode"] == 0
+    return 0 if ok else 1

@@ -42,7 +42,9 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=None, help="stop after S seconds of simulated time")
     p.add_argument("--no-truth", action="store_true", help="do not write the simtruth stream")
     p.add_argument("--wait-reader", type=float, default=0.0, metavar="S",
-                   help="wait up to S seconds for a camera reader before the first frame")
+                   help="wait up to S seconds for camera readers before the first frame")
+    p.add_argument("--readers", type=int, default=1, metavar="N",
+                   help="with --wait-reader: how many camera readers to wait for (default 1)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config value, e.g. --set atmosphere.r0_m=0.12 (repeatable; TOML literal)")
     return p
@@ -83,7 +85,8 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         proc = SimProcess(cfg, clock=args.clock, seed=args.seed, modulated=args.modulated,
-                          magnitude=args.magnitude, truth=not args.no_truth, wait_reader_s=args.wait_reader)
+                          magnitude=args.magnitude, truth=not args.no_truth, wait_reader_s=args.wait_reader,
+                          wait_readers=args.readers)
     except ConfigError as exc:
         print(f"rtc sim: config error: {exc}", file=sys.stderr)
         return 2

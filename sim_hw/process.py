@@ -76,11 +76,14 @@ class SimProcess:
     truth : bool
         Write the ``simtruth`` stream (needs the modal basis; built once, then cached).
     wait_reader_s : float
-        Before the first frame, wait up to this long for a reader on the camera stream (0: do not wait).
+        Before the first frame, wait up to this long for readers on the camera stream (0: do not wait).
+    wait_readers : int
+        How many camera readers to wait for (e.g. 2: the daemon and a recorder, so neither misses frame 0).
     """
 
     def __init__(self, cfg, *, clock: str = "lockstep", seed: int | None = None, modulated: bool | None = None,
-                 magnitude: float | None = None, truth: bool = True, wait_reader_s: float = 0.0):
+                 magnitude: float | None = None, truth: bool = True, wait_reader_s: float = 0.0,
+                 wait_readers: int = 1):
         if clock not in ("lockstep", "realtime"):
             raise ValueError(f"clock must be 'lockstep' or 'realtime', got {clock!r}")
         if magnitude is not None:
@@ -91,6 +94,7 @@ class SimProcess:
         self.bench = build_bench(cfg, seed)
         self.truth = truth
         self.wait_reader_s = wait_reader_s
+        self.wait_readers = max(1, int(wait_readers))
         self.stop_requested = False
         self._streams: list[Stream] = []
 
@@ -203,7 +207,8 @@ class SimProcess:
 
     def _wait_for_reader(self, cam: Stream) -> None:
         end = time.monotonic() + self.wait_reader_s
-        while self.wait_reader_s > 0 and not cam.reader_pids() and time.monotonic() < end and not self.stop_requested:
+        while (self.wait_reader_s > 0 and len(cam.reader_pids()) < self.wait_readers and time.monotonic() < end
+               and not self.stop_requested):
             time.sleep(0.01)
 
     def _post(self, f, cam: Stream, sci: Stream, tru: Stream | None) -> int:
