@@ -204,6 +204,21 @@ class Preprocessor:
         self._index = index.ravel()
         self._inner = np.ascontiguousarray(np.broadcast_to(inner, (4, p, p))).ravel()
         self._ref_flat = ref.ravel()
+        # Fast path when the four crops sit on a 2x2 grid (the quadrants, or any pupils aligned in rows and
+        # columns): one strided copy of the four inner regions into a buffer whose 2-px border stays zero
+        # forever, then a multiply into ``out`` and the reference subtraction; no index gather, no border
+        # multiply (the zero border times the scale is zero, minus the zero reference border). Same values.
+        (y0, x0), (y1, x1), (y2, x2), (y3, x3) = params.origins
+        self._grid = y0 == y1 and y2 == y3 and x0 == x2 and x1 == x3
+        self._crops = np.zeros((4, p, p), np.float32)
+        self._crops_flat = self._crops.reshape(-1)
+        self._crops_inner = self._crops.reshape(2, 2, p, p)[:, :, b:p - b, b:p - b]
+        item = np.dtype(np.float32).itemsize
+        self._grid_start = (y0 + b) * w + x0 + b
+        self._grid_shape = (2, 2, p - 2 * b, p - 2 * b)
+        self._grid_strides = ((y2 - y0) * w * item, (x1 - x0) * item, w * item, item)
+        self._view_key: object = None  # the array the cached strided view reads (raw frame or _work)
+        self._view: np.ndarray | None = None
 
     @property
     def input_shape(self) -> tuple[int, int, int]:
@@ -238,19 +253,31 @@ class Preprocessor:
             raise InputShapeError(f"out must be C-contiguous float32 {self._ref.shape}, got {out.dtype} {out.shape}")
         if prm.dark is not None:
             src = np.subtract(raw.reshape(-1), prm.dark.reshape(-1), out=self._work, casting="unsafe")
+            key = self._work
         elif raw.dtype == np.float32 and raw.flags.c_contiguous:
             src = raw.reshape(-1)  # a view: no copy of the frame at all
+            key = raw
         else:
             src = self._work
             np.copyto(src, raw.reshape(-1), casting="unsafe")
+            key = self._work
         flux = float(np.dot(src, self._maskf)) if self._maskf is not None else float(src.sum())
         if not (flux > prm.min_flux) or flux != flux or flux == float("inf"):
             raise LowFluxError(f"frame flux {flux:.4g} <= min_flux {prm.min_flux:.4g} (source lost or shutter "
                                "closed?); frame skipped", flux)
         flat = out.reshape(-1)
-        np.take(src, self._index, out=flat)
-        np.multiply(flat, np.float32(prm.image_norm / flux), out=flat)
-        np.multiply(flat, self._inner, out=flat)
+        scale = float(prm.image_norm) / flux  # a Python float: numpy applies it as float32, as np.float32(scale) would
+        if self._grid:
+            if key is not self._view_key:  # the loop passes the same buffer every frame: build the view once
+                self._view = np.lib.stride_tricks.as_strided(src[self._grid_start:], self._grid_shape,
+                                                             self._grid_strides, writeable=False)
+                self._view_key = key
+            np.copyto(self._crops_inner, self._view)
+            np.multiply(self._crops_flat, scale, out=flat)
+        else:
+            np.take(src, self._index, out=flat)
+            np.multiply(flat, scale, out=flat)
+            np.multiply(flat, self._inner, out=flat)
         np.subtract(flat, self._ref_flat, out=flat)
         return out
 

@@ -46,6 +46,8 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--loop-cpu", type=int, default=None, help="CPU for the loop thread (default: the last)")
     p.add_argument("--writer-cpu", type=int, default=None, help="CPU for the camera writer (default: the first)")
     p.add_argument("--fifo", type=int, default=0, help="SCHED_FIFO priority for the loop (default 0: off)")
+    p.add_argument("--spin-us", type=float, default=0.0,
+                   help="input.spin_us of the loop: block, then poll cnt0 this long before each frame (default 0)")
     return p
 
 
@@ -97,7 +99,8 @@ def _find_model(arg: str | None) -> tuple[Path | None, str]:
         return Path(arg), "given"
     models = ROOT / "engines" / "models"
     if models.is_dir():
-        for pattern in ("*small*.onnx", "*small*/model_fp32.onnx", "*.onnx", "*/model_fp32.onnx"):
+        # fp32 first: on the CPU provider an fp16 file is upcast at load (same arithmetic, extra casts)
+        for pattern in ("*small*fp32.onnx", "*small*.onnx", "*small*/model_fp32.onnx", "*.onnx", "*/model_fp32.onnx"):
             found = sorted(models.glob(pattern))
             if found:
                 return found[0], "shipped"
@@ -123,7 +126,7 @@ def _representative_cnn(directory: Path, kit) -> Path:
 
 
 def run_case(rate_hz: float, engine_name: str, engine_path: Path, kit, frames: int, warmup: int,
-             loop_cpu: int | None, writer_cpu: int | None, fifo: int, workdir: Path) -> dict:
+             loop_cpu: int | None, writer_cpu: int | None, fifo: int, workdir: Path, spin_us: float = 0.0) -> dict:
     """Run one case and return its result row (µs)."""
     import conftree
     from rtc.config import LoopConfig
@@ -135,7 +138,8 @@ def run_case(rate_hz: float, engine_name: str, engine_path: Path, kit, frames: i
     shm.mkdir()
     os.environ["MILK_SHM_DIR"] = str(shm)
     cfg = conftree.from_dict(LoopConfig, {
-        "name": "bench", "input": {"stream": "bcam", "trigger_timeout_s": 1.0, "open_timeout_s": 30.0},
+        "name": "bench", "input": {"stream": "bcam", "trigger_timeout_s": 1.0, "open_timeout_s": 30.0,
+                                   "spin_us": spin_us},
         "engine": {"path": str(engine_path), "provider": "cpu", "threads": 1},
         "controller": {"gain": 0.1, "leak": 0.01, "limit_nm": 1e5, "loop_on_at_start": True},
         "dm": {"m2c": str(kit.m2c_path), "prefix": "bdm"},
@@ -198,7 +202,8 @@ def run_case(rate_hz: float, engine_name: str, engine_path: Path, kit, frames: i
     overhead = tot - t.window("inference")
     st = t.statistics()
     row = {
-        "case": f"{engine_name}@{rate_hz:g}Hz", "rate_hz": rate_hz, "engine": engine_name,
+        "case": f"{engine_name}@{rate_hz:g}Hz" + (f"+spin{spin_us:g}" if spin_us else ""), "rate_hz": rate_hz,
+        "engine": engine_name, "spin_us": spin_us,
         "median_us": st.stages["total"].median_us, "p99_us": st.stages["total"].p99_us,
         "p999_us": st.stages["total"].p999_us, "max_us": st.stages["total"].max_us,
         "missed_frames": int(missed), "frames": int(t.frames),
@@ -288,12 +293,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"machine: {_machine()}\nversions: {_versions()}\nsettings: P={kit_kw['p']} n_modes="
               f"{kit_kw['n_modes']} n_act={kit_kw['n_act']}, {args.frames} frames (+{args.warmup} warm-up) per "
               f"case, loop CPU {loop_cpu}, writer CPU {writer_cpu}, SCHED_FIFO {args.fifo or 'off'}, "
+              f"spin {args.spin_us:g} µs, "
               f"ORT threads 1, CNN: {paths.get('cnn', '-')} ({origin or '-'})", flush=True)
         for rate in rates:
             for name in names:
                 print(f"running {name} @ {rate:g} Hz ...", file=sys.stderr, flush=True)
                 rows.append(run_case(rate, name, paths[name], kit, args.frames, args.warmup, loop_cpu,
-                                     writer_cpu, args.fifo, work))
+                                     writer_cpu, args.fifo, work, args.spin_us))
     hdr = (f"{'case':<18}{'frames':>8}{'missed':>8}{'median':>9}{'p99':>9}{'p99.9':>9}{'max':>9}"
            f"{'infer':>9}{'overhead':>10}{'late':>6}  (µs; late = camera posts > 1 period late)")
     print(hdr)

@@ -26,6 +26,9 @@ class InputConfig:
     kind: str = field(default="raw", metadata=choices("raw", "preprocessed"))  # raw (2P,2P) or (4,P,P) input
     trigger_timeout_s: float = field(default=0.5, metadata=bounds(0.001, 60.0))
     open_timeout_s: float = field(default=30.0, metadata=bounds(0.0, 3600.0))  # wait for the stream to appear
+    # 0: wake on the semaphore only. >0: block on it until this long before the next frame is due (from the
+    # measured period), then poll cnt0: the wake drops from the kernel's ~30-50 µs to ~1 µs for a core's time
+    spin_us: float = field(default=0.0, metadata=bounds(0.0, 100000.0))
 
 
 @dataclass(frozen=True)

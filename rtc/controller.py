@@ -30,6 +30,7 @@ def mfilt_update(
     hits: np.ndarray,
     tmp: np.ndarray,
     hit_mask: np.ndarray,
+    no_clip_below: float = -1.0,
 ) -> int:
     """One leaky-integrator step in place; returns the number of modes clipped this frame.
 
@@ -49,6 +50,10 @@ def mfilt_update(
         Per-mode limit-hit counters, incremented in place.
     tmp : float32 (n_modes,), hit_mask : bool (n_modes,)
         Scratch buffers.
+    no_clip_below : float, optional
+        A bound, nm^2, below which ``sum(cmd**2)`` proves that no mode reached its limit (e.g. a little under
+        ``min(limit)**2``): then one dot product replaces the three-ufunc clip test. Negative (default): always
+        run the full test. :class:`ModalController` passes ``(0.999 * min(limit))**2``.
 
     Returns
     -------
@@ -59,6 +64,10 @@ def mfilt_update(
     np.multiply(tmp, gain_mult, out=tmp)
     np.multiply(cmd, one_minus_leak, out=cmd)
     np.subtract(cmd, tmp, out=cmd)
+    # |cmd_i| <= ||cmd|| < min(limit) when the squared norm is below the bound (the 0.1 % margin covers the
+    # float32 rounding of a 10^4-term dot many times over); NaN/Inf fail the comparison and take the full test
+    if no_clip_below >= 0.0 and float(np.dot(cmd, cmd)) < no_clip_below:
+        return 0
     np.abs(cmd, out=tmp)
     np.greater(tmp, limit, out=hit_mask)
     n = int(np.count_nonzero(hit_mask))
@@ -120,6 +129,8 @@ class ModalController:
         np.add(self._oml, 1.0, out=self._oml)
         np.multiply(self.limit_factors, self.limit, out=self._lim)
         np.negative(self._lim, out=self._nlim)
+        low = float(self._lim.min()) if self.n_modes else 0.0
+        self._no_clip_below = (0.999 * low) ** 2 if low > 0 else -1.0  # see mfilt_update
 
     def set(self, name: str, value: float | np.ndarray) -> None:
         """Apply one validated parameter (scalar or per-mode array), copying into the preallocated buffers."""
@@ -169,7 +180,7 @@ class ModalController:
             self.last_clipped = 0
             return False
         self.last_clipped = mfilt_update(self.cmd, modeval, self.zeropoint, self._gm, self._oml, self._lim,
-                                         self._nlim, self.limit_hits, self._tmp, self._mask)
+                                         self._nlim, self.limit_hits, self._tmp, self._mask, self._no_clip_below)
         self.frames_closed += 1
         if self.steps_left > 0:
             self.steps_left -= 1

@@ -15,7 +15,9 @@ from __future__ import annotations
 
 import collections
 import logging
+import os
 import threading
+import time
 from pathlib import Path
 from typing import Callable
 
@@ -29,13 +31,15 @@ from rtc.errors import DaemonConfigError
 from rtc.params import daemon_params
 from rtc.safety import SafetyMonitor
 from rtc.timing import STAGES, LoopTimer
-from streams import Stream, StreamError, StreamNotFoundError, now_ns
+from streams import CLOCK_ISIO, Stream, StreamError, StreamNotFoundError, now_ns
 
 __all__ = ["RtcLoop", "LOOP_STATES", "build_preprocessor", "open_engine"]
 
 log = logging.getLogger(__name__)
 
 LOOP_STATES = ("INIT", "ACTIVE", "PAUSED", "STOPPED", "ERROR", "CRASHED")
+
+_clock_ns = time.clock_gettime_ns  # now_ns() without its Python frame: six stamps per frame
 
 
 def open_engine(cfg: LoopConfig, path: str | Path):
@@ -138,6 +142,10 @@ class RtcLoop:
         self.stop_requested = False
         self.errors = 0
         self._last_wake = 0
+        self._spin_ns = int(cfg.input.spin_us * 1e3)
+        self._period_ns = 0  # running estimate of the input frame period (spin wait)
+        self._last_writetime = 0
+        self._grid_ns = 0  # predicted write time of the last frame on the camera's schedule
         self.streams: dict[str, Stream] = {}
         self.reader = None
         self.dm: DmCombiner | None = None
@@ -286,7 +294,7 @@ class RtcLoop:
         cfg = self.cfg
         r = self.reader
         try:
-            frame = r.read(out=self.raw if self.raw_mode else self.x, timeout=cfg.input.trigger_timeout_s)
+            frame = self._next_frame(r, self.raw if self.raw_mode else self.x)
         except TimeoutError:
             self.timer.timeouts += 1
             if self.controller.closed:
@@ -295,7 +303,7 @@ class RtcLoop:
                     self.open_loop(reason)
             self._apply_pending()  # after the check: a loop closed during this wait gets a full timeout
             return False
-        t_wake = now_ns()
+        t_wake = _clock_ns(CLOCK_ISIO)
         if self._pending or self._next_engine is not None:
             self._apply_pending()
         self.timer.missed_frames = r.missed_frames
@@ -310,10 +318,10 @@ class RtcLoop:
                     reason = self.safety.check_low_flux(exc.flux)
                     if reason:
                         self.open_loop(reason)
-        t_pre = now_ns()
+        t_pre = _clock_ns(CLOCK_ISIO)
         if engine_ok:
             self.engine.run(self.x, out=self.modeval)
-        t_inf = now_ns()
+        t_inf = _clock_ns(CLOCK_ISIO)
         if engine_ok:
             reason = self.safety.nonfinite(self.modeval)
             if reason is not None:
@@ -324,15 +332,15 @@ class RtcLoop:
             elif ctl.update(self.modeval):
                 self.dm.set_loop_command(self.m2c, ctl.cmd)
                 n_sat = self.dm.saturated(cfg.dm.stroke_um)
-                reason = self.safety.check_frame(self.modeval, ctl.last_clipped, n_sat,
-                                                 self.timer.consecutive_overruns)
+                # check_frame() minus its NaN/Inf test, which nonfinite() just did
+                reason = self.safety.check_limits(ctl.last_clipped, n_sat, self.timer.consecutive_overruns)
                 if reason is not None:
                     self.open_loop(reason)
-        t_ctl = now_ns()
+        t_ctl = _clock_ns(CLOCK_ISIO)
         src = self.streams["input"]
         trigger = (src.inode, frame.cnt0, r.sem_index, t_wake)
         self.dm.post(frame.atime_ns, trigger)
-        t_post = now_ns()
+        t_post = _clock_ns(CLOCK_ISIO)
         # secondary outputs after the DM: they are not on the frame -> DM latency path
         self.dm.post_loop_channel(frame.atime_ns, trigger)
         if engine_ok:
@@ -341,7 +349,7 @@ class RtcLoop:
         dec = cfg.outputs.wfsim_decimation
         if dec and self.timer.frames % dec == 0:
             self.streams["wfsim"].write(self.x, atime=frame.atime_ns, trigger=trigger)
-        t_aux = now_ns()
+        t_aux = _clock_ns(CLOCK_ISIO)
         wt = frame.writetime_ns
         period = t_wake - self._last_wake if self._last_wake else 0
         self._last_wake = t_wake
@@ -350,12 +358,51 @@ class RtcLoop:
         timing = self.streams.get("timing")
         if timing is not None:  # this frame's stage times, for the recorder (off the latency path)
             tv = self.timing_us
-            tv[0], tv[1], tv[2], tv[3] = t_wake - wt, t_pre - t_wake, t_inf - t_pre, t_ctl - t_inf
-            tv[4], tv[5], tv[6], tv[7] = t_post - t_ctl, t_aux - t_post, t_post - wt, period
+            tv[:] = (t_wake - wt, t_pre - t_wake, t_inf - t_pre, t_ctl - t_inf, t_post - t_ctl, t_aux - t_post,
+                     t_post - wt, period)  # one store: ns -> float32 as eight item stores would round them
             tv *= 1e-3
             timing.write(tv, atime=frame.atime_ns, trigger=trigger)
         self.last_cnt0 = frame.cnt0
         return True
+
+    def _next_frame(self, r, out: np.ndarray):
+        """Wait for the next input frame: on the semaphore, or (``input.spin_us``) block, then poll ``cnt0``."""
+        timeout = self.cfg.input.trigger_timeout_s
+        spin_ns = self._spin_ns
+        period = self._period_ns
+        if not spin_ns or not period:
+            return self._timed(r.read(out=out, timeout=timeout))
+        due = self._grid_ns + period
+        block_s = (due - spin_ns - time.clock_gettime_ns(CLOCK_ISIO)) * 1e-9
+        if block_s > 0:
+            try:
+                return self._timed(r.read(out=out, timeout=block_s))  # the frame came early
+            except TimeoutError:
+                pass
+        s, last = r.stream, r.last_cnt0
+        end = time.monotonic_ns() + 3 * spin_ns
+        while s.cnt0 == last and time.monotonic_ns() < end:
+            os.sched_yield()  # lets other threads (control, telemetry) have the GIL while we poll
+        if s.cnt0 != last:
+            return self._timed(r.read_nowait(out=out))
+        return self._timed(r.read(out=out, timeout=timeout))  # late or lost: back to the semaphore
+
+    def _timed(self, frame):
+        """Track the camera's frame grid (for the spin wait) from the frames' write times.
+
+        The period is a running mean of the intervals; the grid follows the earliest arrivals (a late frame
+        does not move the next frame's due time, an early one pulls the grid back), so a camera on a fixed
+        schedule is predicted even when some frames are posted late.
+        """
+        wt = frame.writetime_ns
+        if self._last_writetime:
+            dt = wt - self._last_writetime
+            if 0 < dt < 1_000_000_000:
+                self._period_ns = dt if not self._period_ns else (self._period_ns * 15 + dt) // 16
+        self._last_writetime = wt
+        grid = self._grid_ns + self._period_ns if self._grid_ns else wt
+        self._grid_ns = wt if wt < grid or wt - grid > 4 * self._period_ns else grid + (wt - grid) // 16
+        return frame
 
     def _post_after_error(self) -> None:
         # keep the once-per-frame DM post a lockstep simulator waits on, even for a failed frame

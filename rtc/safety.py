@@ -67,6 +67,10 @@ class SafetyMonitor:
         """
         if not math.isfinite(float(np.dot(modeval, modeval))):
             return "engine output contains NaN or Inf"
+        return self.check_limits(n_clipped, n_saturated, consecutive_overruns)
+
+    def check_limits(self, n_clipped: int, n_saturated: int, consecutive_overruns: int) -> str | None:
+        """:meth:`check_frame` without the NaN/Inf test, for a caller that already ran :meth:`nonfinite`."""
         if not self.enabled:
             return None
         if n_clipped > self.max_modes_at_limit:

@@ -98,6 +98,9 @@ class LoopTimer:
             raise ValueError(f"ring_size must be >= 1, got {ring_size}")
         self.ring = np.zeros((len(STAGES), int(ring_size)), np.int64)
         self.size = int(ring_size)
+        # the same memory as a flat memoryview: an item store costs ~40 ns there, ~120 ns as ring[k, i]
+        self._flat = memoryview(self.ring.reshape(-1))
+        self._offsets = tuple(k * self.size for k in range(len(STAGES)))
         self.overrun_ns = int(overrun_ns)
         self.frames = 0
         self.missed_frames = 0
@@ -109,15 +112,16 @@ class LoopTimer:
                total: int, period: int) -> bool:
         """Store one frame's stage durations (ns); returns whether this frame overran the budget."""
         i = self.frames % self.size
-        r = self.ring
-        r[0, i] = wake
-        r[1, i] = preprocess
-        r[2, i] = inference
-        r[3, i] = control
-        r[4, i] = post
-        r[5, i] = aux
-        r[6, i] = total
-        r[7, i] = period
+        r = self._flat
+        o0, o1, o2, o3, o4, o5, o6, o7 = self._offsets
+        r[o0 + i] = wake
+        r[o1 + i] = preprocess
+        r[o2 + i] = inference
+        r[o3 + i] = control
+        r[o4 + i] = post
+        r[o5 + i] = aux
+        r[o6 + i] = total
+        r[o7 + i] = period
         self.frames += 1
         busy = preprocess + inference + control + post + aux
         if self.overrun_ns and busy > self.overrun_ns:

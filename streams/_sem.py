@@ -16,6 +16,10 @@ import time
 from ._layout import Timespec
 
 _libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+# The same library without GIL release, for the two calls that never block (post, trywait): releasing and
+# re-taking the GIL is most of a ctypes call's cost (~0.8 us -> ~0.5 us), and on the writer every post sits
+# between the frame being complete and the reader waking. Errors are read back through the checked wrappers.
+_libc_nogil = ctypes.PyDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
 
 _sem_init = _libc.sem_init
 _sem_init.argtypes = (ctypes.c_void_p, ctypes.c_int, ctypes.c_uint)
@@ -23,8 +27,10 @@ _sem_init.restype = ctypes.c_int
 _sem_post = _libc.sem_post
 _sem_post.argtypes = (ctypes.c_void_p,)
 _sem_post.restype = ctypes.c_int
-raw_sem_post = _sem_post  # unchecked (returns 0 or -1), for the writer's hot loop
-_sem_trywait = _libc.sem_trywait
+raw_sem_post = _libc_nogil.sem_post  # unchecked (returns 0 or -1), GIL held (never blocks): the writer's hot loop
+raw_sem_post.argtypes = (ctypes.c_void_p,)
+raw_sem_post.restype = ctypes.c_int
+_sem_trywait = _libc_nogil.sem_trywait
 _sem_trywait.argtypes = (ctypes.c_void_p,)
 _sem_trywait.restype = ctypes.c_int
 _sem_timedwait = _libc.sem_timedwait

@@ -196,7 +196,7 @@ class StreamReader:
         """Wait for a new frame without copying it; return its ``cnt0`` (then read :attr:`array` zero-copy)."""
         deadline = None if timeout is None else time.monotonic() + timeout
         self._wait_new(deadline, timeout)
-        c = self._s._md.cnt0
+        c = self._s._mdq[_CNT0]
         self._count(c)
         return c
 

@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING, Literal
 import numpy as np
 
 from . import _create, _keywords, _sem
-from ._env import now_ns, pid_alive, shm_dir, stream_path
+from ._env import CLOCK_ISIO, pid_alive, shm_dir, stream_path
 from ._layout import (DATATYPES, METADATA_SIZE, NB_PROCTRACE, SEM_T_SIZE, SEMAPHORE_MAXVAL, CBFrameMD, Keyword,
                       Layout, Metadata, NotReadyError, ProcTrace, layout_for, validate)
 from .errors import (StreamBrokenError, StreamBusyError, StreamClosedError, StreamError, StreamNotFoundError,
@@ -35,6 +35,16 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 Trigger = tuple[int, int, int, int]  # (trigger_inode, trigger_cnt0, sem_index, procstart_ns)
+
+# Word indices of the header fields the hot path touches, in the uint64 view ``Stream._mdq`` (byte 288 = write in
+# ``Stream._mdb``), and of streamproctrace[0] in ``_trq`` (uint64) / ``_tri`` (uint32: the int32 pairs). Stores go
+# through these memoryviews (~40 ns each) instead of ctypes fields (~300 ns, nested Timespec ~700 ns); values are
+# masked to the field width, which is exactly what a ctypes store does (two's-complement wrap).
+_ATIME, _WTIME, _INODE, _CNT0, _CNT1, _WRITE = 23, 25, 29, 33, 34, 288
+_TR_INODE, _TR_PROCSTART, _TR_UPDATE, _TR_CNT0 = 1, 2, 4, 7  # uint64 words
+_TR_MODE, _TR_PID, _TR_SEMINDEX, _TR_STATUS = 0, 1, 12, 13  # uint32 words
+_M64, _M32, _NS = (1 << 64) - 1, (1 << 32) - 1, 1_000_000_000
+_clock_ns = time.clock_gettime_ns
 
 
 class Stream:
@@ -73,9 +83,11 @@ class Stream:
         self._mdq = memoryview(mm)[:METADATA_SIZE].cast("Q")
         self._mdb = memoryview(mm)[:METADATA_SIZE]
         self._trq = memoryview(mm)[lay.proctrace: lay.proctrace + 64].cast("Q")
+        self._tri = memoryview(mm)[lay.proctrace: lay.proctrace + 64].cast("I")
         self._kw = (Keyword * lay.nb_kw).from_buffer(mm, lay.kw)
         self._read_pids = np.frombuffer(mm, np.int32, lay.nb_sem, lay.sem_read_pid)
         self._write_pids = np.frombuffer(mm, np.int32, lay.nb_sem, lay.sem_write_pid)
+        self._wpid_mv = memoryview(mm)[lay.sem_write_pid: lay.sem_write_pid + 4 * lay.nb_sem].cast("i")
         self._trace = (ProcTrace * NB_PROCTRACE).from_buffer(mm, lay.proctrace)
         self._cb_md = (CBFrameMD * lay.cbsize).from_buffer(mm, lay.cb_md) if lay.cbsize else None
         self._cb = (np.frombuffer(mm, self.dtype, lay.nelement * lay.cbsize, lay.cb_data)
@@ -87,6 +99,7 @@ class Stream:
         # sem_t value words as uint32 (value of semaphore i at [8 * i]; semlog right after), for post()
         self._semvals = memoryview(mm)[lay.sem: lay.semlog + SEM_T_SIZE].cast("I")
         self._post_list = [(8 * i, i, a) for i, a in enumerate(self._sem_addrs)]
+        self._semlog_k = 8 * lay.nb_sem
 
     # ------------------------------------------------------------------ creation / opening
     @classmethod
@@ -215,22 +228,30 @@ class Stream:
     @property
     def cnt0(self) -> int:
         """Frame counter (+1 per write)."""
-        return self._live().cnt0
+        if self._mm is None:
+            self._live()  # raises StreamClosedError
+        return self._mdq[_CNT0]
 
     @property
     def cnt1(self) -> int:
         """Last slice written in a 3-D rolling buffer (writer-managed)."""
-        return self._live().cnt1
+        if self._mm is None:
+            self._live()
+        return self._mdq[_CNT1]
 
     @property
     def write_flag(self) -> bool:
         """True while a writer is modifying the data."""
-        return bool(self._live().write)
+        if self._mm is None:
+            self._live()
+        return bool(self._mdb[_WRITE])
 
     @property
     def inode(self) -> int:
         """Inode recorded in the header at creation (``md->inode``)."""
-        return self._live().inode
+        if self._mm is None:
+            self._live()
+        return self._mdq[_INODE]
 
     @property
     def creator_pid(self) -> int:
@@ -335,16 +356,19 @@ class Stream:
         StreamValueError
             Wrong shape or an unsafe cast; the stream is left untouched.
         """
-        md = self._live()
-        frame = np.asarray(frame)
+        if self._mm is None:
+            self._live()  # raises StreamClosedError
+        if frame.__class__ is not np.ndarray:
+            frame = np.asarray(frame)
         if frame.shape != self.shape:
             raise StreamValueError(f"stream {self.name!r}: frame shape {frame.shape} != stream shape {self.shape}")
-        if not np.can_cast(frame.dtype, self.dtype, "same_kind"):
+        dt = frame.dtype
+        if dt is not self.dtype and not np.can_cast(dt, self.dtype, "same_kind"):  # identity: the usual case
             raise StreamValueError(f"stream {self.name!r}: cannot write {frame.dtype} into {self.dtype} "
                                    "(cast it explicitly)")
-        md.write = 1
-        np.copyto(self.array, frame, casting="same_kind")
-        return self._finish(md, atime, cnt1, trigger)
+        self._mdb[_WRITE] = 1
+        self.array[...] = frame  # the cast was checked above ('same_kind'): same result as np.copyto, cheaper
+        return self._finish(self._md, atime, cnt1, trigger)
 
     @contextmanager
     def writing(self, *, atime: int | None = None, cnt1: int | None = None,
@@ -363,43 +387,58 @@ class Stream:
         self._finish(md, atime, cnt1, trigger)
 
     def _finish(self, md: Metadata, atime: int | None, cnt1: int | None, trigger: Trigger | None) -> int:
-        lay = self.layout
-        t = now_ns()
+        t = _clock_ns(CLOCK_ISIO)
         if self._cb is not None:
-            slot = md.CBindex + 1
-            if slot >= lay.cbsize:
-                slot = 0
-                md.CBcycle += 1
-            # The C library leaves CircBuff_md zero; we fill it so readers can date each slot and catch up on
-            # missed frames. cnt0 is cleared before the data is overwritten and set after: a reader that sees
-            # the same cnt0 before and after its copy got an untouched slot.
-            cmd = self._cb_md[slot]
-            cmd.cnt0 = 0
-            self._cb[slot] = self.array
-            cmd.cnt0 = md.cnt0 + 1
-            cmd.cnt1 = md.cnt1 if cnt1 is None else cnt1
-            cmd.atime.set_ns(t if atime is None else atime)
-            cmd.writetime.set_ns(t)
-            md.CBindex = slot
-        md.writetime.set_ns(t)
-        md.atime.set_ns(t if atime is None else atime)
+            self._write_cb(md, t, atime, cnt1)
+        q = self._mdq
+        sec, nsec = divmod(t, _NS)
+        q[_WTIME] = sec & _M64
+        q[_WTIME + 1] = nsec
+        if atime is None:
+            q[_ATIME] = sec & _M64
+            q[_ATIME + 1] = nsec
+        else:
+            a_sec, a_nsec = divmod(int(atime), _NS)
+            q[_ATIME] = a_sec & _M64
+            q[_ATIME + 1] = a_nsec
         if cnt1 is not None:
             md.cnt1 = cnt1
         if trigger is not None:
-            tr = self._trace[0]
-            tr.triggermode = 3  # PROCESSINFO_TRIGGERMODE_SEMAPHORE
-            tr.procwrite_PID = self._pid
-            tr.trigger_inode = int(trigger[0])
-            tr.cnt0 = int(trigger[1])
-            tr.trigsemindex = int(trigger[2])
-            tr.ts_procstart.set_ns(int(trigger[3]))
-            tr.ts_streamupdate.set_ns(t)
-            tr.triggerstatus = 2  # PROCESSINFO_TRIGGERSTATUS_RECEIVED
-        cnt0 = md.cnt0 + 1
-        md.cnt0 = cnt0
-        md.write = 0
+            trq, tri = self._trq, self._tri
+            tri[_TR_MODE] = 3  # PROCESSINFO_TRIGGERMODE_SEMAPHORE
+            tri[_TR_PID] = self._pid & _M32
+            trq[_TR_INODE] = int(trigger[0]) & _M64
+            trq[_TR_CNT0] = int(trigger[1]) & _M64
+            tri[_TR_SEMINDEX] = int(trigger[2]) & _M32
+            p_sec, p_nsec = divmod(int(trigger[3]), _NS)
+            trq[_TR_PROCSTART] = p_sec & _M64
+            trq[_TR_PROCSTART + 1] = p_nsec
+            trq[_TR_UPDATE] = sec & _M64
+            trq[_TR_UPDATE + 1] = nsec
+            tri[_TR_STATUS] = 2  # PROCESSINFO_TRIGGERSTATUS_RECEIVED
+        cnt0 = q[_CNT0] + 1
+        q[_CNT0] = cnt0
+        self._mdb[_WRITE] = 0
         self.post()
         return cnt0
+
+    def _write_cb(self, md: Metadata, t: int, atime: int | None, cnt1: int | None) -> None:
+        lay = self.layout
+        slot = md.CBindex + 1
+        if slot >= lay.cbsize:
+            slot = 0
+            md.CBcycle += 1
+        # The C library leaves CircBuff_md zero; we fill it so readers can date each slot and catch up on
+        # missed frames. cnt0 is cleared before the data is overwritten and set after: a reader that sees
+        # the same cnt0 before and after its copy got an untouched slot.
+        cmd = self._cb_md[slot]
+        cmd.cnt0 = 0
+        self._cb[slot] = self.array
+        cmd.cnt0 = md.cnt0 + 1
+        cmd.cnt1 = md.cnt1 if cnt1 is None else cnt1
+        cmd.atime.set_ns(t if atime is None else atime)
+        cmd.writetime.set_ns(t)
+        md.CBindex = slot
 
     def post(self) -> None:
         """Post every semaphore whose value is below 10 (recording our PID in semWritePID), then semlog.
@@ -410,13 +449,13 @@ class Stream:
         """
         if self._mm is None:
             raise StreamClosedError(f"stream {self.name!r} is closed; open it again")
-        pid, post, vals = self._pid, _sem.raw_sem_post, self._semvals
+        pid, post, vals, wpids = self._pid, _sem.raw_sem_post, self._semvals, self._wpid_mv
         for k, i, addr in self._post_list:
             if vals[k] < SEMAPHORE_MAXVAL:
                 if post(addr):
                     _sem.sem_post(addr)  # failed: let the checked wrapper raise the OSError
-                self._write_pids[i] = pid
-        if vals[8 * len(self._post_list)] < SEMAPHORE_MAXVAL:
+                wpids[i] = pid
+        if vals[self._semlog_k] < SEMAPHORE_MAXVAL:
             post(self._semlog_addr)
 
     # ------------------------------------------------------------------ circular buffer
@@ -484,7 +523,7 @@ class Stream:
         for attr in ("_md", "_kw", "_trace", "_cb_md", "_base"):
             setattr(self, attr, None)
         self._read_pids = self._write_pids = self._cb = None  # type: ignore[assignment]
-        for view in (self._semvals, self._mdq, self._mdb, self._trq):
+        for view in (self._semvals, self._mdq, self._mdb, self._trq, self._tri, self._wpid_mv):
             view.release()
         self._post_list = []
         self._sem_addrs = []

@@ -233,3 +233,19 @@ def test_an_existing_flat_channel_is_kept_and_summed(loop_config, camera, kit):
     np.testing.assert_allclose(Stream.open(names["dm"]).array, 0.25)
     loop.shutdown()
     flat.close()
+
+
+def test_spin_wait_sees_every_frame_in_order_and_learns_the_camera_period(running, kit):
+    loop, cam, names, post = running(input={"spin_us": 300.0})
+    modeval = Stream.open(f"{names['loop']}_modeval").reader()
+    first = cam.cnt0
+    period_s = 0.004
+    t0 = time.monotonic()
+    for k in range(60):  # a camera on a 250 Hz grid; each frame is processed before the next is posted
+        time.sleep(max(0.0, t0 + k * period_s - time.monotonic()))
+        post()
+    assert _wait(lambda: loop.last_cnt0 == first + 60)
+    assert loop.reader.missed_frames == 0 and loop.timer.timeouts == 0
+    assert modeval.read(timeout=2).trigger_cnt0 == first + 60
+    assert 0.5 * period_s < loop._period_ns * 1e-9 < 2 * period_s
+    modeval.close()
