@@ -22,7 +22,7 @@ import typing
 from pathlib import Path
 from typing import Any, Literal, TypeVar, get_args, get_origin, get_type_hints
 
-__all__ = ["ConfigError", "bounds", "choices", "from_dict", "load", "to_dict", "replace_path"]
+__all__ = ["ConfigError", "bounds", "choices", "from_dict", "load", "parse_overrides", "to_dict", "replace_path"]
 
 T = TypeVar("T")
 
@@ -57,6 +57,31 @@ def load(cls: type[T], path: str | Path, overrides: dict | None = None) -> T:
         return from_dict(cls, data)
     except ConfigError as exc:
         raise ConfigError(f"{path}: {exc}") from None
+
+
+def parse_overrides(items: list[str]) -> dict:
+    """Command-line ``--set`` items to a nested dict: ``["a.b=1", "c=x"]`` -> ``{"a": {"b": 1}, "c": "x"}``.
+
+    Values parse as TOML literals (numbers, booleans, quoted strings, arrays); anything else is a plain string.
+    The result is merged over the file by :func:`load`, so it is validated like the file.
+    """
+    out: dict = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(f"--set {item!r}: expected KEY=VALUE with a dotted key (e.g. controller.gain=0.4)")
+        try:
+            value = tomllib.loads(f"v = {text}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = text  # a bare word: take it as a string
+        node = out
+        parts = key.strip().split(".")
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"--set {item!r}: {part} is given both as a value and as a table")
+        node[parts[-1]] = value
+    return out
 
 
 def _merge(base: dict, extra: dict) -> dict:

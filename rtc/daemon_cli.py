@@ -11,11 +11,10 @@ import argparse
 import logging
 import signal
 import sys
-import tomllib
 
-from conftree import ConfigError
+from conftree import ConfigError, parse_overrides
 
-__all__ = ["main", "parse_overrides"]
+__all__ = ["main"]
 
 log = logging.getLogger(__name__)
 
@@ -34,25 +33,6 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--loop-on", action="store_true", help="close the loop at start")
     p.add_argument("--frames", type=int, default=None, help="stop after N frames (tests, benchmarks)")
     return p
-
-
-def parse_overrides(items: list[str]) -> dict:
-    """``["a.b=1", "c='x'"]`` -> nested dict; values parse as TOML, else as plain strings."""
-    out: dict = {}
-    for item in items:
-        key, sep, text = item.partition("=")
-        if not sep or not key:
-            raise ConfigError(f"--set {item!r}: expected KEY=VALUE (e.g. controller.gain=0.4)")
-        try:
-            value = tomllib.loads(f"v = {text}")["v"]
-        except tomllib.TOMLDecodeError:
-            value = text
-        node = out
-        parts = key.strip().split(".")
-        for part in parts[:-1]:
-            node = node.setdefault(part, {})
-        node[parts[-1]] = value
-    return out
 
 
 def main(argv: list[str] | None = None) -> int:

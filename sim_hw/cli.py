@@ -11,7 +11,7 @@ import logging
 import signal
 import sys
 
-from conftree import ConfigError
+from conftree import ConfigError, parse_overrides
 
 from .config import config_names, load_sim_config
 from .errors import SimError
@@ -50,24 +50,6 @@ def _build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _overrides(items: list[str]) -> dict:
-    import tomllib
-
-    out: dict = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise ConfigError(f"--set {item!r}: expected KEY=VALUE")
-        try:
-            parsed = tomllib.loads(f"v = {value}")["v"]
-        except tomllib.TOMLDecodeError:
-            parsed = value
-        node = out
-        parts = key.split(".")
-        for part in parts[:-1]:
-            node = node.setdefault(part, {})
-        node[parts[-1]] = parsed
-    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -77,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
         print("rtc sim: --frames must be >= 1", file=sys.stderr)
         return 2
     try:
-        cfg = load_sim_config(args.config, _overrides(args.set))
+        cfg = load_sim_config(args.config, parse_overrides(args.set))
     except ConfigError as exc:
         print(f"rtc sim: config error: {exc}", file=sys.stderr)
         return 2

@@ -77,3 +77,14 @@ def test_round_trip_and_replace_path():
         replace_path(cfg, "inner.gain", 9.0)
     with pytest.raises(ConfigError, match="unknown key"):
         replace_path(cfg, "inner.nope", 1)
+
+
+def test_command_line_overrides_parse_as_toml_values():
+    from conftree import parse_overrides
+
+    assert parse_overrides(["inner.gain=0.5", "name=aol1", "rates=[1.0, 2.0]", "enabled=false"]) == {
+        "inner": {"gain": 0.5}, "name": "aol1", "rates": [1.0, 2.0], "enabled": False}
+    with pytest.raises(ConfigError, match="expected KEY=VALUE"):
+        parse_overrides(["gain"])
+    with pytest.raises(ConfigError, match="both as a value and as a table"):
+        parse_overrides(["a=1", "a.b=2"])

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from rtc.ctl import request
-from rtc.daemon_cli import parse_overrides
+from conftree import parse_overrides
 from rtc.sdnotify import Notifier
 from streams import Stream
 
