@@ -54,6 +54,13 @@ class DatagenConfig:
     """Chunk i uses ``numpy.random.SeedSequence([seed, i])``."""
     rms_nm: tuple[float, float] = field(default=(0.2, 600.0), metadata=bounds(0.0, lo_open=True))
     """Wavefront rms range (nm, log-uniform), in-band."""
+    rms_focus_nm: tuple[float, float] = field(default=(20.0, 800.0), metadata=bounds(0.0, lo_open=True))
+    """Second rms range (nm, log-uniform) for the fraction ``rms_focus_fraction`` of the samples: puts the
+    samples where the pyramid is nonlinear (log-uniform 0.2-600 nm spends half of them below ~11 nm, where the
+    linear path alone is already right)."""
+    rms_focus_fraction: float = field(default=0.0, metadata=bounds(0.0, 1.0))
+    """Fraction of samples drawn from ``rms_focus_nm`` instead of ``rms_nm`` (0: the plain log-uniform draw,
+    and the random stream of a chunk is exactly the one without this option)."""
     psd_index: tuple[float, float] = (-3.0, -1.0)
     """PSD power-law index range (uniform); mode std goes as k**(index/2)."""
     magnitude: tuple[float, float] = (0.0, 10.0)
@@ -73,6 +80,8 @@ class DatagenConfig:
     def __post_init__(self) -> None:
         if self.rms_nm[0] > self.rms_nm[1]:
             raise ValueError(f"rms_nm: lower bound {self.rms_nm[0]} above upper {self.rms_nm[1]}")
+        if self.rms_focus_nm[0] > self.rms_focus_nm[1]:
+            raise ValueError(f"rms_focus_nm: lower bound {self.rms_focus_nm[0]} above upper {self.rms_focus_nm[1]}")
         if self.psd_index[0] > self.psd_index[1] or self.magnitude[0] > self.magnitude[1]:
             raise ValueError("psd_index and magnitude ranges must be (low, high)")
 
@@ -141,6 +150,9 @@ class SampleDrawer:
     def draw(self, rng: np.random.Generator, n: int, cfg: DatagenConfig) -> dict[str, np.ndarray]:
         """``n`` random samples following ``cfg``'s distributions."""
         rms = draw_log_uniform(rng, cfg.rms_nm[0], cfg.rms_nm[1], n)
+        if cfg.rms_focus_fraction > 0:  # only then: the default keeps the random stream of older datasets
+            focus = draw_log_uniform(rng, cfg.rms_focus_nm[0], cfg.rms_focus_nm[1], n)
+            rms = np.where(rng.random(n) < cfg.rms_focus_fraction, focus, rms)
         index = rng.uniform(cfg.psd_index[0], cfg.psd_index[1], n)
         u = rng.random(n)
         lo, hi = cfg.magnitude

@@ -297,6 +297,7 @@ def ship(summary: dict, dest: str | Path, name: str, command: str, *, ran_as: st
                 "training: torch seed + seeded splits/order), so a rerun reproduces the metrics, not "
                 "necessarily the bits (torch CPU kernels are not bit-deterministic across thread schedules)",
         "files": {k: {"bytes": (dest / k).stat().st_size} for k in files},
+        "config": summary["config"],  # every setting of the run (the TOML after --set overrides)
         "data": summary["data"],
         "validation": {
             "val_rel_rms_linear_only": summary["train"]["val_loss_initial"],

@@ -17,6 +17,7 @@ from engines.training.data import ChunkDataset, completed_chunks, finalize_datas
 # ``engines.training.data`` never pay for (or need) torch.
 _LAZY = {
     "code_version": "export", "export_onnx": "export", "relative_rms_error": "export",
+    "fp16_arithmetic_estimate": "export", "fp32_modules": "export", "fp32_node_names": "export",
     "relative_rms_loss": "loss",
     "CnnReconstructor": "model", "LinearPath": "model", "UNetResidual": "model", "default_valid_mask": "model",
     "low_rank_factors": "model",
@@ -34,6 +35,9 @@ __all__ = [
     "default_valid_mask",
     "export_onnx",
     "finalize_dataset",
+    "fp16_arithmetic_estimate",
+    "fp32_modules",
+    "fp32_node_names",
     "load_checkpoint",
     "load_manifest",
     "low_rank_factors",

@@ -165,14 +165,18 @@ class UNetResidual(nn.Module):
         nn.init.zeros_(self.head.weight)  # f == 0 at initialisation: the network starts as the linear path
         nn.init.zeros_(self.head.bias)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def features(self, x: torch.Tensor) -> torch.Tensor:
+        """The flattened input of the dense head, (B, head_channels * side**2): everything but the head."""
         skips = [self.stem(x)]
         for block in self.down:
             skips.append(block(skips[-1]))
         z = skips.pop()
         for up, merge in zip(self.up, self.merge, strict=True):
             z = merge(torch.cat([up(z), skips.pop()], dim=1))
-        return self.head(self.squeeze(z).flatten(1))
+        return self.squeeze(z).flatten(1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.head(self.features(x))
 
 
 class CnnReconstructor(nn.Module):

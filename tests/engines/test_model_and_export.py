@@ -135,3 +135,22 @@ def test_missing_metadata_is_a_metadata_error(exported, tmp_path):
     onnx.save(m, str(path))
     with pytest.raises(MetadataError, match="missing metadata"):
         load_engine(path)
+
+
+def test_fp16_file_keeps_head_linear_path_and_output_arithmetic_fp32_without_round_trips(exported):
+    from onnx import numpy_helper
+
+    out, report, x, _ = exported
+    m16 = onnx.load(out / "model_fp16.onnx")
+    inits = {t.name: t.data_type for t in m16.graph.initializer}
+    assert inits["residual.head.weight"] == onnx.TensorProto.FLOAT and inits["anchor"] == onnx.TensorProto.FLOAT
+    assert inits["residual.stem.0.0.weight"] == onnx.TensorProto.FLOAT16  # the body is FP16
+    producer = {o: n for n in m16.graph.node for o in n.output}
+    for n in m16.graph.node:  # no FP32 -> FP16 -> FP32 pair rounding an FP32 tensor on its way
+        if n.op_type == "Cast" and n.input[0] in producer and producer[n.input[0]].op_type == "Cast":
+            raise AssertionError(f"cast round trip {producer[n.input[0]].name} -> {n.name}")
+    # re-anchored: a flat frame is exactly 0 in the FP16 file too
+    e16 = load_engine(out, provider="cpu", precision="fp16")
+    assert np.abs(e16.run(np.zeros(SHAPE, np.float32))).max() < 1e-5
+    assert report["errors"]["fp16_arithmetic_vs_fp32_torch"] < 10 * FP16_TOL
+    assert numpy_helper.to_array(next(t for t in m16.graph.initializer if t.name == "anchor")).dtype == np.float32

@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rtc.ctl import request
 from conftree import parse_overrides
+from rtc.ctl import request
 from rtc.sdnotify import Notifier
 from streams import Stream
 

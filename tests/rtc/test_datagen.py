@@ -167,3 +167,20 @@ def test_noisy_samples_keep_noise_below_the_configured_fraction_of_their_rms(tmp
     uncapped = drawer.draw(np.random.default_rng(0), 400, DatagenConfig(noiseless_fraction=0.0,
                                                                           max_noise_to_signal=0.0))
     assert not np.isnan(uncapped["magnitude"]).any()
+
+
+def test_rms_focus_fraction_moves_samples_into_the_focus_range_and_zero_keeps_the_old_draw():
+    drawer = SampleDrawer(SimSensor(FakeBench(), modulated=False))
+    base = DatagenConfig(noiseless_fraction=1.0)
+    focused = DatagenConfig(noiseless_fraction=1.0, rms_focus_nm=(20.0, 800.0), rms_focus_fraction=0.75)
+    plain = drawer.draw(np.random.default_rng(1), 400, base)["rms_nm"]
+    mixed = drawer.draw(np.random.default_rng(1), 400, focused)["rms_nm"]
+    assert np.mean(plain >= 20) == pytest.approx(np.log(600 / 20) / np.log(600 / 0.2), abs=0.08)  # ~0.42
+    assert np.mean(mixed >= 20) == pytest.approx(0.75 + 0.25 * 0.42, abs=0.06)
+    assert mixed.min() >= 0.2 and mixed.max() <= 800
+    # fraction 0 (the default) draws exactly what the config without the option drew
+    off = DatagenConfig(noiseless_fraction=1.0, rms_focus_nm=(20.0, 800.0), rms_focus_fraction=0.0)
+    np.testing.assert_array_equal(drawer.draw(np.random.default_rng(1), 50, off)["rms_nm"],
+                                  drawer.draw(np.random.default_rng(1), 50, base)["rms_nm"])
+    with pytest.raises(ValueError, match="rms_focus_nm"):
+        DatagenConfig(rms_focus_nm=(800.0, 20.0))
