@@ -26,7 +26,6 @@ import logging
 import shutil
 import sys
 import time
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -119,20 +118,7 @@ def load_train_config(path: str | Path, sets: list[str] | None = None) -> TrainR
     """
     import conftree
 
-    overrides: dict[str, Any] = {}
-    for item in sets or []:
-        key, sep, text = item.partition("=")
-        if not sep or not key:
-            raise ConfigError(f"--set {item!r}: expected dotted.key=value")
-        try:
-            value = tomllib.loads(f"v = {text}")["v"]
-        except tomllib.TOMLDecodeError:
-            value = text  # a bare word: take it as a string
-        node = overrides
-        parts = key.split(".")
-        for part in parts[:-1]:
-            node = node.setdefault(part, {})
-        node[parts[-1]] = value
+    overrides = conftree.parse_overrides(sets or [])
     return conftree.load(TrainRunConfig, path, overrides)
 
 
