@@ -101,7 +101,7 @@ class StreamRecorder:
     """
 
     def __init__(self, name: str, session: Recorder, writer_gate: threading.Event | None = None) -> None:
-        from streams import Stream, StreamReader  # the recorder alone needs streams; `info` does not
+        from streams import Stream  # the recorder alone needs streams; `info` does not
 
         cfg = session.config
         self.name = name
@@ -111,7 +111,10 @@ class StreamRecorder:
         self.dtype = np.dtype(stream.dtype)
         inode = int(stream.inode)
         stream.close()
-        self.reader = StreamReader(name)
+        # The reader attaches in its own thread, at start(): a frame posted between attaching and the first
+        # read would be lost (only the newest is in the stream), so nothing may run in between.
+        self.reader = None
+        self._attached = threading.Event()
         self.rec_dtype = record_dtype(self.shape, self.dtype)
         self.ring = np.zeros(cfg.queue, self.rec_dtype)  # zeros touches the pages: no faults while recording
         self._scratch = np.zeros(self.shape, self.dtype)
@@ -124,7 +127,7 @@ class StreamRecorder:
         self.tail = 0  # frames taken out (writer thread only)
         self.seen = 0
         self.queue_peak = 0
-        self._last_cnt0: int | None = int(self.reader.last_cnt0)  # gaps count from where we attached
+        self._last_cnt0: int | None = None  # gaps count from where we attached
         self._pending_missed = 0
         self._wake = threading.Event()
         self._reader_done = threading.Event()
@@ -140,9 +143,11 @@ class StreamRecorder:
 
     # -- threads ---------------------------------------------------------------------------------------------
     def start(self) -> None:
+        """Start the threads; returns once the reader is attached (so callers can order attachments)."""
         self._open_chunk()
         for t in self._threads:
             t.start()
+        self._attached.wait(max(self.session.config.open_timeout_s, 1.0))
 
     def join(self, timeout: float | None = None) -> None:
         for t in self._threads:
@@ -162,6 +167,13 @@ class StreamRecorder:
         return run
 
     def _read_loop(self) -> None:
+        from streams import StreamReader
+
+        try:
+            self.reader = StreamReader(self.name)
+            self._last_cnt0 = int(self.reader.last_cnt0)
+        finally:
+            self._attached.set()
         q = len(self.ring)
         limit = self.session.config.frames if self.session.first_stream == self.name else 0
         stop = self.session.stop_event
@@ -284,7 +296,8 @@ class StreamRecorder:
         )
 
     def close(self) -> None:
-        self.reader.close()
+        if self.reader is not None:
+            self.reader.close()
 
 
 class Recorder:
