@@ -198,6 +198,8 @@ class StreamsConfig:
     dm: str = "dm00disp"
     science: str = "camsci"
     truth: str = "simtruth"
+    # fast circular buffer of the camera stream: a recorder that falls behind catches up from it
+    camera_cbsize: int = field(default=16, metadata=bounds(0, 4096))
 
 
 @dataclass(frozen=True)

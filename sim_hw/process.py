@@ -122,7 +122,7 @@ class SimProcess:
 
     def _create_outputs(self, wfs):
         st, cfg = self.cfg.streams, self.cfg
-        cam = Stream.create(st.camera, wfs.frame_shape, np.float32, nb_keywords=16)
+        cam = Stream.create(st.camera, wfs.frame_shape, np.float32, nb_keywords=16, cbsize=st.camera_cbsize)
         static = {"magnitude": float(cfg.photons.magnitude), "sensor": "modulated" if self.modulated else "unmodulated",
                   "modulation": float(wfs.modulation), "photons": float(wfs.photons),
                   "frame_rate_hz": float(cfg.timing.frame_rate_hz), "camera": cfg.camera.model,

@@ -170,7 +170,8 @@ class StreamRecorder:
         from streams import StreamReader
 
         try:
-            self.reader = StreamReader(self.name)
+            # every_frame: when we fall behind a stream with a circular buffer, catch up from it in order
+            self.reader = StreamReader(self.name, every_frame=True)
             self._last_cnt0 = int(self.reader.last_cnt0)
         finally:
             self._attached.set()
