@@ -18,15 +18,6 @@ _counter = itertools.count()
 
 
 @pytest.fixture
-def shm(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
-    """A fresh stream directory, exported as MILK_SHM_DIR (spawned children inherit it)."""
-    d = tmp_path / "shm"
-    d.mkdir()
-    monkeypatch.setenv("MILK_SHM_DIR", str(d))
-    return d
-
-
-@pytest.fixture
 def uid() -> str:
     """A unique prefix for stream and loop names."""
     return f"t{os.getpid()}x{next(_counter)}"

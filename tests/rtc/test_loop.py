@@ -12,15 +12,7 @@ import pytest
 from rtc.config import load_loop_config
 from rtc.loop import RtcLoop
 from streams import Stream
-
-
-def _wait(pred, timeout=5.0):
-    t0 = time.monotonic()
-    while not pred():
-        if time.monotonic() - t0 > timeout:
-            return False
-        time.sleep(0.005)
-    return True
+from tests._util import wait_until as _wait
 
 
 @pytest.fixture

@@ -17,14 +17,6 @@ streams = pytest.importorskip("streams")
 ROOT = Path(__file__).resolve().parents[2]
 
 
-@pytest.fixture
-def shm(tmp_path, monkeypatch):
-    d = tmp_path / "shm"
-    d.mkdir()
-    monkeypatch.setenv("MILK_SHM_DIR", str(d))
-    return d
-
-
 def _spawn(*args):
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1", RTC_LOG_LEVEL="WARNING")
     return subprocess.Popen([sys.executable, "-m", "rtc.cli", "sim", *args], cwd=ROOT, env=env,

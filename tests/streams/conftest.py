@@ -14,15 +14,6 @@ _counter = itertools.count()
 
 
 @pytest.fixture
-def shm(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
-    """A fresh stream directory, exported as MILK_SHM_DIR (spawned children inherit it)."""
-    d = tmp_path / "shm"
-    d.mkdir()
-    monkeypatch.setenv("MILK_SHM_DIR", str(d))
-    return d
-
-
-@pytest.fixture
 def name() -> str:
     """A unique stream name."""
     return f"t{os.getpid()}_{next(_counter)}"
