@@ -58,6 +58,22 @@ def test_full_queue_is_counted_as_drops_and_what_was_written_reads(shm, uid, tmp
     s.close()
 
 
+def test_a_burst_faster_than_the_reader_is_caught_up_from_the_circular_buffer(shm, uid, tmp_path):
+    s = Stream.create(f"{uid}cb", (4, 8), np.float32, cbsize=16)
+    rec = Recorder(RecorderConfig(streams=(s.name,), out=str(tmp_path / "sess"), queue=64)).start()
+    sr = rec.recorders[0]
+    for k in range(12):  # back to back: far faster than one semaphore wake per frame
+        s.write(_frame(k, (4, 8)), atime=5_000 + k)
+    _until(lambda: sr.seen == 12, what="the burst caught up")
+    m = rec.stop()
+    assert m.streams[s.name].missed_by_reader == 0
+    got = Session(tmp_path / "sess").read(s.name)
+    assert got["cnt0"].tolist() == list(range(1, 13))
+    for rec_, k in zip(got, range(12), strict=True):
+        assert rec_["data"].tobytes() == _frame(k, (4, 8)).tobytes() and rec_["atime_ns"] == 5_000 + k
+    s.close()
+
+
 def test_rotation_by_size_and_info_summary(shm, uid, tmp_path, capsys):
     s = Stream.create(f"{uid}rot", (4, 8, 8), np.float32)
     out = tmp_path / "sess"
