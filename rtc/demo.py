@@ -179,7 +179,13 @@ def _wait_for(path: Path, proc: subprocess.Popen, timeout: float) -> None:
         time.sleep(0.05)
 
 
-def _stop(proc: subprocess.Popen, timeout: float = 20.0) -> int:
+def private_shm_dir(prefix: str) -> Path:
+    """A fresh stream directory for one run, on tmpfs where there is one."""
+    return Path(tempfile.mkdtemp(prefix=prefix, dir="/dev/shm" if Path("/dev/shm").is_dir() else None))
+
+
+def stop_process(proc: subprocess.Popen, timeout: float = 20.0) -> int:
+    """SIGTERM a process we started (it stops cleanly), SIGKILL it after ``timeout`` s; returns its exit code."""
     if proc.poll() is None:
         proc.send_signal(signal.SIGTERM)
         try:
@@ -199,7 +205,7 @@ def run_case(case: Case, *, frames: int, seed: int, magnitude: float, out: Path,
     from rtc.ctl import request
 
     res = CaseResult(case.label)
-    shm = Path(tempfile.mkdtemp(prefix="rtc-demo-", dir="/dev/shm" if Path("/dev/shm").is_dir() else None))
+    shm = private_shm_dir("rtc-demo-")
     env = {**os.environ, "MILK_SHM_DIR": str(shm), "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
     os.environ["MILK_SHM_DIR"] = str(shm)  # for this process's own stream reader
     case_dir = out / case.label
@@ -240,11 +246,11 @@ def run_case(case: Case, *, frames: int, seed: int, magnitude: float, out: Path,
                 print(f"  ({case.label}) daemon did not answer: {exc}", file=sys.stderr)
         finally:
             stop.set()
-            res.sim_returncode = _stop(sim)
+            res.sim_returncode = stop_process(sim)
             if recorder is not None:
-                _stop(recorder)
+                stop_process(recorder)
             if daemon is not None:
-                res.daemon_returncode = _stop(daemon)
+                res.daemon_returncode = stop_process(daemon)
             if follower.is_alive():
                 follower.join(5)
             shutil.rmtree(shm, ignore_errors=True)

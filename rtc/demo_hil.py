@@ -15,11 +15,12 @@ import os
 import shutil
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+
+from rtc.demo import private_shm_dir, stop_process
 
 __all__ = ["RECORDED_STREAMS", "recorder_command", "hil_check"]
 
@@ -34,10 +35,6 @@ def recorder_command(out: Path, events_endpoint: str) -> list[str]:
     """The ``rtc record`` command line for a demo session."""
     return [sys.executable, "-m", "rtc.cli", "record", *RECORDED_STREAMS, "--out", str(out), "--open-timeout",
             "120", "--events", events_endpoint, "--quiet"]
-
-
-def _private_shm() -> Path:
-    return Path(tempfile.mkdtemp(prefix="rtc-hil-", dir="/dev/shm" if Path("/dev/shm").is_dir() else None))
 
 
 def _wait_reader(name: str, daemon: subprocess.Popen, timeout: float) -> None:
@@ -60,7 +57,7 @@ def _check_one(session: Path, loop_toml: Path, stream: str, report: Path, log_di
     from rtc.record import Session
     from streams import Stream
 
-    shm = _private_shm()
+    shm = private_shm_dir("rtc-hil-")
     saved = os.environ.get("MILK_SHM_DIR")
     os.environ["MILK_SHM_DIR"] = str(shm)
     env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
@@ -77,12 +74,7 @@ def _check_one(session: Path, loop_toml: Path, stream: str, report: Path, log_di
                 [sys.executable, "-m", "rtc.cli", "replay", str(session), "--stream", "camwfs", "--check", stream,
                  "--report", str(report)], env=env, capture_output=True, text=True, timeout=600)
         finally:
-            if daemon.poll() is None:
-                daemon.terminate()
-                try:
-                    daemon.wait(20)
-                except subprocess.TimeoutExpired:
-                    daemon.kill()
+            stop_process(daemon)
             shutil.rmtree(shm, ignore_errors=True)
             if saved is None:
                 os.environ.pop("MILK_SHM_DIR", None)

@@ -369,8 +369,10 @@ class RtcLoop:
         """Wait for the next input frame: on the semaphore, or (``input.spin_us``) block, then poll ``cnt0``."""
         timeout = self.cfg.input.trigger_timeout_s
         spin_ns = self._spin_ns
+        if not spin_ns:
+            return r.read(out=out, timeout=timeout)
         period = self._period_ns
-        if not spin_ns or not period:
+        if not period:  # still learning the camera's period
             return self._timed(r.read(out=out, timeout=timeout))
         due = self._grid_ns + period
         block_s = (due - spin_ns - time.clock_gettime_ns(CLOCK_ISIO)) * 1e-9
