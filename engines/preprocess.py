@@ -187,6 +187,7 @@ class Preprocessor:
         p, b = params.pupil_box, params.border
         h, w = params.frame_shape
         self._work = np.empty(h * w, np.float32)
+        self._out_ok: np.ndarray | None = None  # last ``out`` that passed the checks
         self._maskf = None if params.mask is None else params.mask.astype(np.float32).ravel()
         # One gather maps the frame onto the (4, P, P) output in a single pass: index of the source pixel of
         # every output pixel, a 0/1 vector that zeroes the border, and the reference crops pre-scaled by
@@ -249,8 +250,11 @@ class Preprocessor:
         prm = self.params
         if raw.shape != prm.frame_shape:
             raise InputShapeError(f"raw frame shape {raw.shape} != {prm.frame_shape} (camera ROI changed?)")
-        if out.shape != self._ref.shape or out.dtype != np.float32 or not out.flags.c_contiguous:
-            raise InputShapeError(f"out must be C-contiguous float32 {self._ref.shape}, got {out.dtype} {out.shape}")
+        if out is not self._out_ok or out.shape != self._ref.shape:  # same buffer every frame: dtype checked once
+            if out.shape != self._ref.shape or out.dtype != np.float32 or not out.flags.c_contiguous:
+                raise InputShapeError(f"out must be C-contiguous float32 {self._ref.shape}, got {out.dtype} "
+                                      f"{out.shape}")
+            self._out_ok = out
         if prm.dark is not None:
             src = np.subtract(raw.reshape(-1), prm.dark.reshape(-1), out=self._work, casting="unsafe")
             key = self._work

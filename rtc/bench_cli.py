@@ -10,6 +10,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "sim": ("sim_hw.bench", "simulator frames/s (unmodulated, modulated, atmosphere, DM) vs hcipy"),
     "engine": ("engines.bench", "reconstructor latency per engine x precision x provider vs dense MVM"),
     "loop": ("rtc.bench_loop", "end-to-end WFS frame -> DM command latency of the daemon"),
+    "stalls": ("rtc.stall_probe", "how often a spinning thread loses its CPU, how late a sleeper wakes"),
     "record": ("rtc.record.bench", "recorder throughput and drops at 4x64x64 float32, 2 kHz"),
 }
 

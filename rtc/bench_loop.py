@@ -48,6 +48,8 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fifo", type=int, default=0, help="SCHED_FIFO priority for the loop (default 0: off)")
     p.add_argument("--spin-us", type=float, default=0.0,
                    help="input.spin_us of the loop: block, then poll cnt0 this long before each frame (default 0)")
+    p.add_argument("--probe-s", type=float, default=10.0,
+                   help="seconds of the machine baseline probes on the loop CPU before the cases (0: skip; default 10)")
     return p
 
 
@@ -295,6 +297,13 @@ def main(argv: list[str] | None = None) -> int:
               f"case, loop CPU {loop_cpu}, writer CPU {writer_cpu}, SCHED_FIFO {args.fifo or 'off'}, "
               f"spin {args.spin_us:g} µs, "
               f"ORT threads 1, CNN: {paths.get('cnn', '-')} ({origin or '-'})", flush=True)
+        stalls = None
+        if args.probe_s > 0:
+            from rtc.stall_probe import probe_in_child, summary_line
+
+            print(f"probing machine stalls on CPU {loop_cpu} for {args.probe_s:g} s ...", file=sys.stderr, flush=True)
+            stalls = probe_in_child(args.probe_s, loop_cpu, args.fifo)
+            print(summary_line(stalls), flush=True)
         for rate in rates:
             for name in names:
                 print(f"running {name} @ {rate:g} Hz ...", file=sys.stderr, flush=True)
@@ -319,7 +328,7 @@ def main(argv: list[str] | None = None) -> int:
         print("histogram skipped: matplotlib not installed (pip install .[plot])", file=sys.stderr)
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        clean = [{k: v for k, v in r.items() if not k.startswith("_")} for r in rows]
+        clean = [{k: v for k, v in r.items() if not k.startswith("_")} | {"machine_stalls": stalls} for r in rows]
         args.json.write_text(json.dumps(clean, indent=1))
         print(f"json: {args.json}")
     return 0

@@ -27,7 +27,8 @@ class InputConfig:
     trigger_timeout_s: float = field(default=0.5, metadata=bounds(0.001, 60.0))
     open_timeout_s: float = field(default=30.0, metadata=bounds(0.0, 3600.0))  # wait for the stream to appear
     # 0: wake on the semaphore only. >0: block on it until this long before the next frame is due (from the
-    # measured period), then poll cnt0: the wake drops from the kernel's ~30-50 µs to ~1 µs for a core's time
+    # measured period), then poll cnt0: the wake drops from the kernel's ~30-50 µs to ~1 µs for a core's time.
+    # >= the frame period: never block (poll all the time; no halted CPU to wake, one CPU at 100 %).
     spin_us: float = field(default=0.0, metadata=bounds(0.0, 100000.0))
 
 
@@ -123,6 +124,9 @@ class RealtimeConfig:
     control_cpus: list[int] = field(default_factory=list)  # control/telemetry thread affinity
     mlockall: bool = False
     gc_freeze: bool = True  # gc.freeze() + gc.disable() while the loop runs
+    # timed waits of the loop thread (spin_us's block before polling) fire this close to their deadline; the
+    # kernel's default for normal threads is 50 µs late. 0: leave it.
+    timer_slack_ns: int = field(default=1, metadata=bounds(0, 10_000_000))
 
 
 @dataclass(frozen=True)

@@ -133,7 +133,7 @@ class DmCombiner:
 
     def set_loop_command(self, m2c: np.ndarray, modecmd: np.ndarray) -> None:
         """Project the modal command onto the loop channel buffer (not yet posted)."""
-        np.matmul(m2c, modecmd, out=self._loop_flat)
+        np.dot(m2c, modecmd, out=self._loop_flat)  # same BLAS gemv as matmul, ~0.7 µs less dispatch
 
     def zero_loop(self) -> None:
         """Loop channel to zero (the DM goes to flat + offsets at the next post)."""

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import collections
 import logging
-import os
 import threading
 import time
 from pathlib import Path
@@ -350,6 +349,8 @@ class RtcLoop:
         if dec and self.timer.frames % dec == 0:
             self.streams["wfsim"].write(self.x, atime=frame.atime_ns, trigger=trigger)
         t_aux = _clock_ns(CLOCK_ISIO)
+        if self._spin_ns:
+            self._timed(frame)
         wt = frame.writetime_ns
         period = t_wake - self._last_wake if self._last_wake else 0
         self._last_wake = t_wake
@@ -366,28 +367,34 @@ class RtcLoop:
         return True
 
     def _next_frame(self, r, out: np.ndarray):
-        """Wait for the next input frame: on the semaphore, or (``input.spin_us``) block, then poll ``cnt0``."""
+        """Wait for the next input frame: on the semaphore, or (``input.spin_us``) block, then poll ``cnt0``.
+
+        The camera's period and frame grid are learnt by :meth:`_timed`, which :meth:`step` calls after the DM
+        post (off the frame -> DM path)."""
         timeout = self.cfg.input.trigger_timeout_s
         spin_ns = self._spin_ns
         if not spin_ns:
             return r.read(out=out, timeout=timeout)
         period = self._period_ns
         if not period:  # still learning the camera's period
-            return self._timed(r.read(out=out, timeout=timeout))
+            return r.read(out=out, timeout=timeout)
+        if spin_ns >= period:  # never block: the CPU is the loop's
+            try:
+                return r.poll(timeout, out)
+            except TimeoutError:
+                self._period_ns = 0  # the camera stopped: learn its period again
+                raise
         due = self._grid_ns + period
         block_s = (due - spin_ns - time.clock_gettime_ns(CLOCK_ISIO)) * 1e-9
         if block_s > 0:
             try:
-                return self._timed(r.read(out=out, timeout=block_s))  # the frame came early
+                return r.read(out=out, timeout=block_s)  # the frame came early
             except TimeoutError:
                 pass
-        s, last = r.stream, r.last_cnt0
-        end = time.monotonic_ns() + 3 * spin_ns
-        while s.cnt0 == last and time.monotonic_ns() < end:
-            os.sched_yield()  # lets other threads (control, telemetry) have the GIL while we poll
-        if s.cnt0 != last:
-            return self._timed(r.read_nowait(out=out))
-        return self._timed(r.read(out=out, timeout=timeout))  # late or lost: back to the semaphore
+        try:
+            return r.poll(3 * spin_ns * 1e-9, out)  # lets other threads have the GIL while polling
+        except TimeoutError:
+            return r.read(out=out, timeout=timeout)  # late or lost: back to the semaphore
 
     def _timed(self, frame):
         """Track the camera's frame grid (for the spin wait) from the frames' write times.

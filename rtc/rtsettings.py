@@ -16,11 +16,14 @@ import sys
 
 from rtc.config import RealtimeConfig
 
-__all__ = ["apply_realtime", "set_affinity", "set_fifo", "lock_memory", "gc_off", "gc_on"]
+__all__ = ["apply_realtime", "set_affinity", "set_fifo", "set_timer_slack", "timer_slack", "lock_memory", "gc_off",
+           "gc_on"]
 
 log = logging.getLogger(__name__)
 
 MCL_CURRENT, MCL_FUTURE = 1, 2
+PR_SET_TIMERSLACK, PR_GET_TIMERSLACK = 29, 30
+_libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
 
 
 def set_fifo(priority: int) -> bool:
@@ -47,10 +50,24 @@ def set_affinity(cpus: list[int], what: str = "loop thread") -> bool:
     return True
 
 
+def set_timer_slack(ns: int) -> bool:
+    """prctl(PR_SET_TIMERSLACK, ns) for the calling thread; False (logged) if refused."""
+    if _libc.prctl(PR_SET_TIMERSLACK, ctypes.c_ulong(ns), 0, 0, 0) != 0:
+        log.warning("timer slack %d ns refused (%s)", ns, os.strerror(ctypes.get_errno()))
+        return False
+    log.info("timer slack %d ns", ns)
+    return True
+
+
+def timer_slack() -> int:
+    """The calling thread's timer slack, ns."""
+    return int(_libc.prctl(PR_GET_TIMERSLACK, 0, 0, 0, 0))
+
+
 def lock_memory() -> bool:
     """mlockall(MCL_CURRENT | MCL_FUTURE), or MCL_CURRENT only when the memlock limit is finite and we are
     not root (future allocations would then fail once the limit is reached); False (logged) if refused."""
-    libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
+    libc = _libc
     flags = MCL_CURRENT | MCL_FUTURE
     try:
         import resource
@@ -84,13 +101,15 @@ def gc_on() -> None:
 
 def apply_realtime(cfg: RealtimeConfig) -> dict[str, bool]:
     """Apply every configured setting to the calling thread; returns what took effect."""
-    done = {"fifo": False, "affinity": False, "mlockall": False, "gc_frozen": False}
+    done = {"fifo": False, "affinity": False, "mlockall": False, "gc_frozen": False, "timer_slack": False}
     # a woken loop thread must get the GIL back quickly from the control thread (default 5 ms)
     sys.setswitchinterval(2e-4)
     if cfg.cpus:
         done["affinity"] = set_affinity(cfg.cpus)
     if cfg.sched_fifo_priority:
         done["fifo"] = set_fifo(cfg.sched_fifo_priority)
+    if cfg.timer_slack_ns:
+        done["timer_slack"] = set_timer_slack(cfg.timer_slack_ns)
     if cfg.mlockall:
         done["mlockall"] = lock_memory()
     if cfg.gc_freeze:

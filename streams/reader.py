@@ -192,6 +192,40 @@ class StreamReader:
         _sem.sem_flush(self._addr)
         return self._take(out, time.monotonic() + SLICE_S)
 
+    def poll(self, timeout: float, out: np.ndarray | None = None, *, yield_cpu: bool = True) -> Frame:
+        """Busy-wait on ``cnt0`` (no semaphore) for a new frame and return a consistent copy.
+
+        The lowest wake latency there is: no futex wake and no halted CPU to bring back (on a VM that is the
+        hypervisor's scheduling delay), at the cost of the calling thread's CPU. Posts to this reader's
+        semaphore are left to accumulate (the writer stops at 10); :meth:`read` copes with them.
+
+        Parameters
+        ----------
+        timeout : float
+            Seconds to poll.
+        out : numpy.ndarray, optional
+            As in :meth:`read`.
+        yield_cpu : bool
+            ``sched_yield`` between polls (releases the GIL, lets same-priority tasks run).
+
+        Raises
+        ------
+        TimeoutError
+            No new frame within ``timeout`` (after a health check: re-creation, dead writer).
+        """
+        self._live()
+        q, last = self._s._mdq, self._last
+        if q[_CNT0] == last:
+            clock, yld = time.monotonic_ns, os.sched_yield
+            end = clock() + int(timeout * 1e9)
+            while q[_CNT0] == last:
+                if clock() > end:
+                    self._check_health()
+                    raise TimeoutError(self._timeout_message(timeout))
+                if yield_cpu:
+                    yld()
+        return self._take(out, time.monotonic() + SLICE_S)
+
     def wait(self, timeout: float | None = 1.0) -> int:
         """Wait for a new frame without copying it; return its ``cnt0`` (then read :attr:`array` zero-copy)."""
         deadline = None if timeout is None else time.monotonic() + timeout

@@ -14,6 +14,7 @@ import ctypes
 import logging
 import mmap
 import os
+import struct
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -37,13 +38,15 @@ log = logging.getLogger(__name__)
 Trigger = tuple[int, int, int, int]  # (trigger_inode, trigger_cnt0, sem_index, procstart_ns)
 
 # Word indices of the header fields the hot path touches, in the uint64 view ``Stream._mdq`` (byte 288 = write in
-# ``Stream._mdb``), and of streamproctrace[0] in ``_trq`` (uint64) / ``_tri`` (uint32: the int32 pairs). Stores go
-# through these memoryviews (~40 ns each) instead of ctypes fields (~300 ns, nested Timespec ~700 ns); values are
-# masked to the field width, which is exactly what a ctypes store does (two's-complement wrap).
-_ATIME, _WTIME, _INODE, _CNT0, _CNT1, _WRITE = 23, 25, 29, 33, 34, 288
-_TR_INODE, _TR_PROCSTART, _TR_UPDATE, _TR_CNT0 = 1, 2, 4, 7  # uint64 words
-_TR_MODE, _TR_PID, _TR_SEMINDEX, _TR_STATUS = 0, 1, 12, 13  # uint32 words
+# ``Stream._mdb``); streamproctrace[0] is read through ``_trq`` (uint64). Stores go through these memoryviews
+# (~40 ns each) or one precompiled struct pack for adjacent fields, instead of ctypes fields (~300 ns, nested
+# Timespec ~700 ns); values are masked to the field width, which is exactly what a ctypes store does.
+_ATIME, _INODE, _CNT0, _CNT1, _WRITE = 23, 29, 33, 34, 288
 _M64, _M32, _NS = (1 << 64) - 1, (1 << 32) - 1, 1_000_000_000
+_ATIME_OFF = 8 * _ATIME
+_TIMES = struct.Struct("<QQQQ")  # atime, writetime; tv_sec masked to 64 bits as a ctypes store would
+_TRACE = struct.Struct("<iIQQQQQIiQ")  # STREAM_PROC_TRACE, 64 bytes (mode, pid, inode, 2 timespecs, semindex, ...)
+assert _TRACE.size == 64
 _clock_ns = time.clock_gettime_ns
 
 
@@ -83,7 +86,7 @@ class Stream:
         self._mdq = memoryview(mm)[:METADATA_SIZE].cast("Q")
         self._mdb = memoryview(mm)[:METADATA_SIZE]
         self._trq = memoryview(mm)[lay.proctrace: lay.proctrace + 64].cast("Q")
-        self._tri = memoryview(mm)[lay.proctrace: lay.proctrace + 64].cast("I")
+        self._trace_off = lay.proctrace
         self._kw = (Keyword * lay.nb_kw).from_buffer(mm, lay.kw)
         self._read_pids = np.frombuffer(mm, np.int32, lay.nb_sem, lay.sem_read_pid)
         self._write_pids = np.frombuffer(mm, np.int32, lay.nb_sem, lay.sem_write_pid)
@@ -390,32 +393,22 @@ class Stream:
         t = _clock_ns(CLOCK_ISIO)
         if self._cb is not None:
             self._write_cb(md, t, atime, cnt1)
-        q = self._mdq
+        mm = self._mm
         sec, nsec = divmod(t, _NS)
-        q[_WTIME] = sec & _M64
-        q[_WTIME + 1] = nsec
+        # atime and writetime are adjacent timespecs: one pack (a memoryview store per word costs ~4x more)
         if atime is None:
-            q[_ATIME] = sec & _M64
-            q[_ATIME + 1] = nsec
+            _TIMES.pack_into(mm, _ATIME_OFF, sec & _M64, nsec, sec & _M64, nsec)
         else:
             a_sec, a_nsec = divmod(int(atime), _NS)
-            q[_ATIME] = a_sec & _M64
-            q[_ATIME + 1] = a_nsec
+            _TIMES.pack_into(mm, _ATIME_OFF, a_sec & _M64, a_nsec, sec & _M64, nsec)
         if cnt1 is not None:
             md.cnt1 = cnt1
         if trigger is not None:
-            trq, tri = self._trq, self._tri
-            tri[_TR_MODE] = 3  # PROCESSINFO_TRIGGERMODE_SEMAPHORE
-            tri[_TR_PID] = self._pid & _M32
-            trq[_TR_INODE] = int(trigger[0]) & _M64
-            trq[_TR_CNT0] = int(trigger[1]) & _M64
-            tri[_TR_SEMINDEX] = int(trigger[2]) & _M32
             p_sec, p_nsec = divmod(int(trigger[3]), _NS)
-            trq[_TR_PROCSTART] = p_sec & _M64
-            trq[_TR_PROCSTART + 1] = p_nsec
-            trq[_TR_UPDATE] = sec & _M64
-            trq[_TR_UPDATE + 1] = nsec
-            tri[_TR_STATUS] = 2  # PROCESSINFO_TRIGGERSTATUS_RECEIVED
+            # the whole streamproctrace[0] in one store; triggermode SEMAPHORE (3), triggerstatus RECEIVED (2)
+            _TRACE.pack_into(mm, self._trace_off, 3, self._pid & _M32, int(trigger[0]) & _M64,
+                             p_sec & _M64, p_nsec, sec & _M64, nsec, int(trigger[2]) & _M32, 2, int(trigger[1]) & _M64)
+        q = self._mdq
         cnt0 = q[_CNT0] + 1
         q[_CNT0] = cnt0
         self._mdb[_WRITE] = 0
@@ -523,7 +516,7 @@ class Stream:
         for attr in ("_md", "_kw", "_trace", "_cb_md", "_base"):
             setattr(self, attr, None)
         self._read_pids = self._write_pids = self._cb = None  # type: ignore[assignment]
-        for view in (self._semvals, self._mdq, self._mdb, self._trq, self._tri, self._wpid_mv):
+        for view in (self._semvals, self._mdq, self._mdb, self._trq, self._wpid_mv):
             view.release()
         self._post_list = []
         self._sem_addrs = []

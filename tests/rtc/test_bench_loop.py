@@ -14,7 +14,7 @@ from rtc import bench_loop
 def test_bench_loop_writes_json_rows(tmp_path):
     out = tmp_path / "b.json"
     rc = bench_loop.main(["--frames", "300", "--warmup", "50", "--rates", "500", "--engines", "linear",
-                          "--json", str(out)])
+                          "--probe-s", "0.4", "--json", str(out)])
     assert rc == 0
     rows = json.loads(out.read_text())
     assert len(rows) == 1
@@ -26,6 +26,8 @@ def test_bench_loop_writes_json_rows(tmp_path):
     assert r["frames"] + r["missed_frames"] <= 350
     assert 0 < r["median_us"] <= r["p99_us"] <= r["max_us"]
     assert out.with_suffix(".png").exists()
+    stalls = r["machine_stalls"]  # the same-run baseline: both probes, on the loop's CPU
+    assert stalls["sleep"]["wakes"] == 400 and stalls["spin"]["seconds"] >= 0.2
 
 
 def test_bench_loop_usage_errors():

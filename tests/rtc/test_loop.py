@@ -241,3 +241,16 @@ def test_spin_wait_sees_every_frame_in_order_and_learns_the_camera_period(runnin
     assert modeval.read(timeout=2).trigger_cnt0 == first + 60
     assert 0.5 * period_s < loop._period_ns * 1e-9 < 2 * period_s
     modeval.close()
+
+
+def test_spin_longer_than_the_period_polls_all_the_time_and_sees_every_frame(running, kit):
+    loop, cam, names, post = running(input={"spin_us": 20000.0})
+    first = cam.cnt0
+    period_s = 0.004
+    t0 = time.monotonic()
+    for k in range(40):
+        time.sleep(max(0.0, t0 + k * period_s - time.monotonic()))
+        post()
+    assert _wait(lambda: loop.last_cnt0 == first + 40)
+    assert loop._spin_ns >= loop._period_ns > 0  # the never-block branch was taken once the period was known
+    assert loop.reader.missed_frames == 0 and loop.timer.timeouts == 0

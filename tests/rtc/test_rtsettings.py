@@ -9,7 +9,7 @@ import sys
 import threading
 
 from rtc.config import RealtimeConfig
-from rtc.rtsettings import apply_realtime, gc_on, set_affinity
+from rtc.rtsettings import apply_realtime, gc_on, set_affinity, timer_slack
 
 
 def _in_thread(fn):
@@ -31,12 +31,15 @@ def test_apply_realtime_freezes_gc_and_pins_the_thread():
     cpu = min(os.sched_getaffinity(0))
     old = sys.getswitchinterval()
     try:
-        report, affinity = _in_thread(lambda: (apply_realtime(RealtimeConfig(cpus=[cpu], gc_freeze=True)),
-                                               os.sched_getaffinity(0)))
+        report, affinity, slack = _in_thread(lambda: (
+            apply_realtime(RealtimeConfig(cpus=[cpu], gc_freeze=True, timer_slack_ns=1000)),
+            os.sched_getaffinity(0), timer_slack()))
         assert report["affinity"] and affinity == {cpu} and report["gc_frozen"]
+        assert report["timer_slack"] and slack == 1000
         assert not gc.isenabled() and gc.get_freeze_count() > 0
     finally:
         gc_on()
         sys.setswitchinterval(old)
     assert gc.isenabled()
     assert os.sched_getaffinity(0) != {cpu} or len(os.sched_getaffinity(0)) == 1  # the test thread was not pinned
+    assert timer_slack() != 1000  # nor given the loop's timer slack

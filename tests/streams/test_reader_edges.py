@@ -73,3 +73,34 @@ def test_raw_semaphore_value_matches_sem_getvalue(shm, name):
                 assert s._semvals[8 * i] == sem_getvalue(s._sem_addrs[i]) == min(k + 1, 10)
         r.read(timeout=1.0)
         assert s._semvals[8 * r.sem_index] == 0  # the read drained this reader's semaphore
+
+
+def test_poll_returns_each_new_frame_and_times_out_without_one(shm, name):
+    import threading
+    import time
+
+    with Stream.create(name, (3,), np.float32) as s, s.reader() as r:
+        s.write(np.full(3, 1.0))
+        f = r.poll(1.0)
+        assert (f.cnt0, f.data[0], f.missed) == (1, 1.0, 0)
+        t0 = time.monotonic()
+        try:
+            r.poll(0.05)
+        except TimeoutError as exc:
+            assert name in str(exc)
+        else:
+            raise AssertionError("poll returned without a new frame")
+        assert time.monotonic() - t0 >= 0.05
+        timer = threading.Timer(0.02, lambda: s.write(np.full(3, 2.0)))  # posted while we poll
+        timer.start()
+        out = np.empty(3, np.float32)
+        f = r.poll(2.0, out)
+        timer.join()
+        assert f.cnt0 == 2 and f.data is out and out[0] == 2.0
+        # posts were left on the semaphore: a blocking read after polling still waits for a *new* frame
+        try:
+            r.read(timeout=0.05)
+        except TimeoutError:
+            pass
+        else:
+            raise AssertionError("read returned a frame already taken by poll")
