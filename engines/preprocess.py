@@ -187,8 +187,13 @@ class Preprocessor:
         p, b = params.pupil_box, params.border
         h, w = params.frame_shape
         self._work = np.empty(h * w, np.float32)
-        self._out_ok: np.ndarray | None = None  # last ``out`` that passed the checks
-        self._maskf = None if params.mask is None else params.mask.astype(np.float32).ravel()
+        self._out_ok: np.ndarray | None = None  # last ``out`` that passed the checks, and its flat view
+        self._out_flat: np.ndarray | None = None
+        self._raw_key: np.ndarray | None = None  # last float32 C-contiguous raw frame, and its flat view
+        self._raw_flat: np.ndarray | None = None
+        # flux = one BLAS dot with the mask (all ones without a mask): ~2 µs, where ndarray.sum() costs ~4
+        self._fluxw = (np.ones(h * w, np.float32) if params.mask is None
+                       else params.mask.astype(np.float32).ravel())
         # One gather maps the frame onto the (4, P, P) output in a single pass: index of the source pixel of
         # every output pixel, a 0/1 vector that zeroes the border, and the reference crops pre-scaled by
         # image_norm (border already zero). Per frame: take, two multiplies, one subtract, all in place.
@@ -254,22 +259,25 @@ class Preprocessor:
             if out.shape != self._ref.shape or out.dtype != np.float32 or not out.flags.c_contiguous:
                 raise InputShapeError(f"out must be C-contiguous float32 {self._ref.shape}, got {out.dtype} "
                                       f"{out.shape}")
-            self._out_ok = out
+            self._out_ok, self._out_flat = out, out.reshape(-1)
         if prm.dark is not None:
             src = np.subtract(raw.reshape(-1), prm.dark.reshape(-1), out=self._work, casting="unsafe")
             key = self._work
+        elif raw is self._raw_key:  # the loop's frame buffer, validated below on its first frame
+            src = key = self._raw_flat
         elif raw.dtype == np.float32 and raw.flags.c_contiguous:
             src = raw.reshape(-1)  # a view: no copy of the frame at all
-            key = raw
+            self._raw_key, self._raw_flat = raw, src
+            key = src
         else:
             src = self._work
             np.copyto(src, raw.reshape(-1), casting="unsafe")
             key = self._work
-        flux = float(np.dot(src, self._maskf)) if self._maskf is not None else float(src.sum())
+        flux = float(np.dot(src, self._fluxw))
         if not (flux > prm.min_flux) or flux != flux or flux == float("inf"):
             raise LowFluxError(f"frame flux {flux:.4g} <= min_flux {prm.min_flux:.4g} (source lost or shutter "
                                "closed?); frame skipped", flux)
-        flat = out.reshape(-1)
+        flat = self._out_flat
         scale = float(prm.image_norm) / flux  # a Python float: numpy applies it as float32, as np.float32(scale) would
         if self._grid:
             if key is not self._view_key:  # the loop passes the same buffer every frame: build the view once

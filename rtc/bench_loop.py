@@ -48,13 +48,16 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fifo", type=int, default=0, help="SCHED_FIFO priority for the loop (default 0: off)")
     p.add_argument("--spin-us", type=float, default=0.0,
                    help="input.spin_us of the loop: block, then poll cnt0 this long before each frame (default 0)")
+    p.add_argument("--writer-spin-us", type=float, default=250.0,
+                   help="the camera process sleeps until this long before each frame, then spins (default 250)")
+    p.add_argument("--telemetry-hz", type=float, default=5.0, help="telemetry PUB rate of the daemon (default 5)")
     p.add_argument("--probe-s", type=float, default=10.0,
                    help="seconds of the machine baseline probes on the loop CPU before the cases (0: skip; default 10)")
     return p
 
 
 def _camera_writer(shm_dir: str, name: str, shape: tuple, rate_hz: float, n_frames: int, cpu: int | None,
-                   fifo: int, ready, start, result) -> None:
+                   fifo: int, ready, start, result, spin_us: float = 250.0) -> None:
     """Child process: create the camera stream and post ``n_frames`` on an absolute schedule."""
     os.environ["MILK_SHM_DIR"] = shm_dir
     if cpu is not None:
@@ -67,9 +70,11 @@ def _camera_writer(shm_dir: str, name: str, shape: tuple, rate_hz: float, n_fram
                 os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo))
             except OSError:
                 pass
+    from rtc.rtsettings import set_timer_slack
     from rtc.synthetic import pupil_frame
     from streams import Stream
 
+    set_timer_slack(1)  # its sleeps end on time (a normal thread's may end 50 µs late)
     rng = np.random.default_rng(0)
     base = pupil_frame(shape[0] // 2)
     frames = [np.clip(base * (1 + 0.05 * rng.standard_normal(shape)), 0, None).astype(np.float32)
@@ -78,6 +83,7 @@ def _camera_writer(shm_dir: str, name: str, shape: tuple, rate_hz: float, n_fram
     ready.set()
     start.wait(60)
     period = int(round(1e9 / rate_hz))
+    spin_ns = int(spin_us * 1e3)
     t0 = time.monotonic_ns() + 20_000_000
     late = 0
     for k in range(n_frames):
@@ -86,8 +92,8 @@ def _camera_writer(shm_dir: str, name: str, shape: tuple, rate_hz: float, n_fram
             dt = target - time.monotonic_ns()
             if dt <= 0:
                 break
-            if dt > 300_000:
-                time.sleep((dt - 250_000) / 1e9)  # sleep most of the way, spin the last 250 µs
+            if dt > spin_ns + 50_000:
+                time.sleep((dt - spin_ns) / 1e9)  # sleep most of the way, spin the last spin_us
         if -dt > period:
             late += 1
         s.write(frames[k & 31])
@@ -128,7 +134,8 @@ def _representative_cnn(directory: Path, kit) -> Path:
 
 
 def run_case(rate_hz: float, engine_name: str, engine_path: Path, kit, frames: int, warmup: int,
-             loop_cpu: int | None, writer_cpu: int | None, fifo: int, workdir: Path, spin_us: float = 0.0) -> dict:
+             loop_cpu: int | None, writer_cpu: int | None, fifo: int, workdir: Path, spin_us: float = 0.0,
+             telemetry_hz: float = 5.0, writer_spin_us: float = 250.0) -> dict:
     """Run one case and return its result row (µs)."""
     import conftree
     from rtc.config import LoopConfig
@@ -148,7 +155,7 @@ def run_case(rate_hz: float, engine_name: str, engine_path: Path, kit, frames: i
         "safety": {"enabled": False},
         "control": {"endpoint": f"ipc://{workdir}/ctl_{engine_name}_{int(rate_hz)}",
                     "telemetry_endpoint": f"ipc://{workdir}/tel_{engine_name}_{int(rate_hz)}",
-                    "telemetry_hz": 5.0, "stats_ring": frames},
+                    "telemetry_hz": telemetry_hz, "stats_ring": frames},
         "realtime": {"cpus": [] if loop_cpu is None else [loop_cpu], "sched_fifo_priority": fifo,
                      "gc_freeze": True},
     })
@@ -157,7 +164,7 @@ def run_case(rate_hz: float, engine_name: str, engine_path: Path, kit, frames: i
     total = frames + warmup
     writer = ctx.Process(target=_camera_writer, args=(str(shm), "bcam", kit.frame_shape, rate_hz, total,
                                                       writer_cpu, fifo if writer_cpu != loop_cpu else 0,
-                                                      ready, start, result), daemon=True)
+                                                      ready, start, result, writer_spin_us), daemon=True)
     writer.start()
     if not ready.wait(60):
         writer.kill()
@@ -295,7 +302,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"machine: {_machine()}\nversions: {_versions()}\nsettings: P={kit_kw['p']} n_modes="
               f"{kit_kw['n_modes']} n_act={kit_kw['n_act']}, {args.frames} frames (+{args.warmup} warm-up) per "
               f"case, loop CPU {loop_cpu}, writer CPU {writer_cpu}, SCHED_FIFO {args.fifo or 'off'}, "
-              f"spin {args.spin_us:g} µs, "
+              f"spin {args.spin_us:g} µs, camera spin {args.writer_spin_us:g} µs, telemetry {args.telemetry_hz:g} Hz, "
               f"ORT threads 1, CNN: {paths.get('cnn', '-')} ({origin or '-'})", flush=True)
         stalls = None
         if args.probe_s > 0:
@@ -308,7 +315,8 @@ def main(argv: list[str] | None = None) -> int:
             for name in names:
                 print(f"running {name} @ {rate:g} Hz ...", file=sys.stderr, flush=True)
                 rows.append(run_case(rate, name, paths[name], kit, args.frames, args.warmup, loop_cpu,
-                                     writer_cpu, args.fifo, work, args.spin_us))
+                                     writer_cpu, args.fifo, work, args.spin_us, args.telemetry_hz,
+                                     args.writer_spin_us))
     hdr = (f"{'case':<18}{'frames':>8}{'missed':>8}{'median':>9}{'p99':>9}{'p99.9':>9}{'max':>9}"
            f"{'infer':>9}{'overhead':>10}{'late':>6}  (µs; late = camera posts > 1 period late)")
     print(hdr)

@@ -26,9 +26,10 @@ class InputConfig:
     kind: str = field(default="raw", metadata=choices("raw", "preprocessed"))  # raw (2P,2P) or (4,P,P) input
     trigger_timeout_s: float = field(default=0.5, metadata=bounds(0.001, 60.0))
     open_timeout_s: float = field(default=30.0, metadata=bounds(0.0, 3600.0))  # wait for the stream to appear
-    # 0: wake on the semaphore only. >0: block on it until this long before the next frame is due (from the
-    # measured period), then poll cnt0: the wake drops from the kernel's ~30-50 µs to ~1 µs for a core's time.
-    # >= the frame period: never block (poll all the time; no halted CPU to wake, one CPU at 100 %).
+    # 0: wake on the semaphore only. >0: sleep until this long before the next frame is due (from the
+    # measured period), then poll cnt0: the wake drops from the kernel's ~30-50 µs to ~10 µs for a share of a
+    # core. >= the frame period: never sleep (poll all the time; one CPU at 100 %: not with SCHED_FIFO, which
+    # the kernel throttles for 50 ms every second when a real-time task takes over 95 % of a CPU).
     spin_us: float = field(default=0.0, metadata=bounds(0.0, 100000.0))
 
 

@@ -22,9 +22,9 @@ __all__ = ["mfilt_update", "ModalController"]
 def mfilt_update(
     cmd: np.ndarray,
     modeval: np.ndarray,
-    zeropoint: np.ndarray,
+    zeropoint: np.ndarray | None,
     gain_mult: np.ndarray,
-    one_minus_leak: np.ndarray,
+    one_minus_leak: np.ndarray | None,
     limit: np.ndarray,
     neg_limit: np.ndarray,
     hits: np.ndarray,
@@ -40,10 +40,11 @@ def mfilt_update(
         Integrator state = modal command, nm; updated in place.
     modeval : float32 (n_modes,)
         Reconstructed modal coefficients of this frame, nm.
-    zeropoint : float32 (n_modes,)
-        Per-mode target, nm (the controller drives ``modeval`` towards it).
+    zeropoint : float32 (n_modes,) or None
+        Per-mode target, nm (the controller drives ``modeval`` towards it); None: all zero (one ufunc less).
     gain_mult, one_minus_leak : float32 (n_modes,)
-        Effective ``gain * mult`` and ``1 - leak`` per mode (dimensionless).
+        Effective ``gain * mult`` and ``1 - leak`` per mode (dimensionless); ``one_minus_leak`` None: no leak.
+        Skipping ``- 0`` and ``* 1`` gives the same bits.
     limit, neg_limit : float32 (n_modes,)
         Effective clip level per mode, nm, and its negative (precomputed to avoid allocation).
     hits : int64 (n_modes,)
@@ -60,9 +61,13 @@ def mfilt_update(
     int
         Modes whose command was clipped this frame.
     """
-    np.subtract(modeval, zeropoint, out=tmp)
-    np.multiply(tmp, gain_mult, out=tmp)
-    np.multiply(cmd, one_minus_leak, out=cmd)
+    if zeropoint is None:
+        np.multiply(modeval, gain_mult, out=tmp)
+    else:
+        np.subtract(modeval, zeropoint, out=tmp)
+        np.multiply(tmp, gain_mult, out=tmp)
+    if one_minus_leak is not None:
+        np.multiply(cmd, one_minus_leak, out=cmd)
     np.subtract(cmd, tmp, out=cmd)
     # |cmd_i| <= ||cmd|| < min(limit) when the squared norm is below the bound (the 0.1 % margin covers the
     # float32 rounding of a 10^4-term dot many times over); NaN/Inf fail the comparison and take the full test
@@ -131,6 +136,8 @@ class ModalController:
         np.negative(self._lim, out=self._nlim)
         low = float(self._lim.min()) if self.n_modes else 0.0
         self._no_clip_below = (0.999 * low) ** 2 if low > 0 else -1.0  # see mfilt_update
+        self._zp_arg = self.zeropoint if self.zeropoint.any() else None  # None: skip the "- 0" ufunc
+        self._oml_arg = None if bool(np.all(self._oml == 1.0)) else self._oml  # None: skip the "* 1" ufunc
 
     def set(self, name: str, value: float | np.ndarray) -> None:
         """Apply one validated parameter (scalar or per-mode array), copying into the preallocated buffers."""
@@ -179,7 +186,7 @@ class ModalController:
         if not self.closed:
             self.last_clipped = 0
             return False
-        self.last_clipped = mfilt_update(self.cmd, modeval, self.zeropoint, self._gm, self._oml, self._lim,
+        self.last_clipped = mfilt_update(self.cmd, modeval, self._zp_arg, self._gm, self._oml_arg, self._lim,
                                          self._nlim, self.limit_hits, self._tmp, self._mask, self._no_clip_below)
         self.frames_closed += 1
         if self.steps_left > 0:

@@ -387,10 +387,9 @@ class RtcLoop:
         due = self._grid_ns + period
         block_s = (due - spin_ns - time.clock_gettime_ns(CLOCK_ISIO)) * 1e-9
         if block_s > 0:
-            try:
-                return r.read(out=out, timeout=block_s)  # the frame came early
-            except TimeoutError:
-                pass
+            # a plain sleep, not a timed semaphore wait: its timeout path (health check, message, exception)
+            # costs ~20 µs right when the frame is due; a frame earlier than the grid is picked up at the end
+            time.sleep(block_s)
         try:
             return r.poll(3 * spin_ns * 1e-9, out)  # lets other threads have the GIL while polling
         except TimeoutError:

@@ -73,13 +73,26 @@ class LoopStatistics:
                 "stages": {k: v.as_dict() for k, v in self.stages.items()}}
 
 
+def _percentile(sorted_values: np.ndarray, q: float) -> float:
+    """numpy's default ('linear') percentile of an already sorted 1-D array."""
+    pos = (sorted_values.size - 1) * q / 100.0
+    lo = int(pos)
+    hi = min(lo + 1, sorted_values.size - 1)
+    a, b = float(sorted_values[lo]), float(sorted_values[hi])
+    return a + (b - a) * (pos - lo)
+
+
 def stage_statistics(values_ns: np.ndarray) -> StageStatistics:
-    """Percentiles (µs) of an array of durations in ns; zeros when empty."""
+    """Percentiles (µs) of an array of durations in ns; zeros when empty.
+
+    One sort and four lookups: the control thread computes these while holding the GIL, which the loop
+    thread needs back at every stage; ``np.percentile`` took ~150 µs per stage on 1000 values here.
+    """
     if values_ns.size == 0:
         return StageStatistics(0.0, 0.0, 0.0, 0.0, 0.0)
-    us = values_ns.astype(np.float64) / 1e3
-    p50, p90, p99, p999 = np.percentile(us, [50, 90, 99, 99.9])
-    return StageStatistics(float(p50), float(p90), float(p99), float(p999), float(us.max()))
+    v = np.sort(values_ns)
+    p50, p90, p99, p999 = (_percentile(v, q) / 1e3 for q in (50, 90, 99, 99.9))
+    return StageStatistics(p50, p90, p99, p999, float(v[-1]) / 1e3)
 
 
 class LoopTimer:
@@ -142,8 +155,9 @@ class LoopTimer:
         row = self.ring[_INDEX[stage]]
         if last is not None and last < n:
             end = self.frames % self.size
-            idx = np.arange(end - last, end) % self.size
-            return row[idx]
+            if end >= last:
+                return row[end - last:end].copy()
+            return np.concatenate((row[end - last:], row[:end]))  # wraps around the ring
         values = row[:n].copy()
         if stage == "period" and self.frames <= self.size and n > 0:
             values = values[1:]  # the first frame has no predecessor

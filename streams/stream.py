@@ -48,6 +48,21 @@ _TIMES = struct.Struct("<QQQQ")  # atime, writetime; tv_sec masked to 64 bits as
 _TRACE = struct.Struct("<iIQQQQQIiQ")  # STREAM_PROC_TRACE, 64 bytes (mode, pid, inode, 2 timespecs, semindex, ...)
 assert _TRACE.size == 64
 _clock_ns = time.clock_gettime_ns
+# A process writes several streams per input frame with the same atime and trigger objects (the daemon: DM,
+# modes, commands, timing): their conversion to header words is kept for the last object seen (one tuple
+# swap: atomic under the GIL, and holding the key keeps its identity unique).
+_atime_memo: tuple = (None, (0, 0))
+_trigger_memo: tuple = (None, (0, 0, 0, 0, 0))
+
+
+def _memo_atime(key: int, words: tuple) -> None:
+    global _atime_memo
+    _atime_memo = (key, words)
+
+
+def _memo_trigger(key: tuple, words: tuple) -> None:
+    global _trigger_memo
+    _trigger_memo = (key, words)
 
 
 class Stream:
@@ -399,15 +414,22 @@ class Stream:
         if atime is None:
             _TIMES.pack_into(mm, _ATIME_OFF, sec & _M64, nsec, sec & _M64, nsec)
         else:
-            a_sec, a_nsec = divmod(int(atime), _NS)
-            _TIMES.pack_into(mm, _ATIME_OFF, a_sec & _M64, a_nsec, sec & _M64, nsec)
+            key, a = _atime_memo
+            if key is not atime:
+                a = divmod(int(atime), _NS)
+                _memo_atime(atime, a)
+            _TIMES.pack_into(mm, _ATIME_OFF, a[0] & _M64, a[1], sec & _M64, nsec)
         if cnt1 is not None:
             md.cnt1 = cnt1
         if trigger is not None:
-            p_sec, p_nsec = divmod(int(trigger[3]), _NS)
+            key, v = _trigger_memo
+            if key is not trigger:
+                p_sec, p_nsec = divmod(int(trigger[3]), _NS)
+                v = (int(trigger[0]) & _M64, p_sec & _M64, p_nsec, int(trigger[2]) & _M32, int(trigger[1]) & _M64)
+                _memo_trigger(trigger, v)
             # the whole streamproctrace[0] in one store; triggermode SEMAPHORE (3), triggerstatus RECEIVED (2)
-            _TRACE.pack_into(mm, self._trace_off, 3, self._pid & _M32, int(trigger[0]) & _M64,
-                             p_sec & _M64, p_nsec, sec & _M64, nsec, int(trigger[2]) & _M32, 2, int(trigger[1]) & _M64)
+            _TRACE.pack_into(mm, self._trace_off, 3, self._pid & _M32, v[0], v[1], v[2], sec & _M64, nsec, v[3], 2,
+                             v[4])
         q = self._mdq
         cnt0 = q[_CNT0] + 1
         q[_CNT0] = cnt0

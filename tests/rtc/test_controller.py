@@ -93,3 +93,25 @@ def test_update_allocates_nothing_visible():
         c.update(rng.standard_normal(8).astype(np.float32))
     assert id(c.cmd) == cmd_id and c.cmd.dtype == np.float32
     assert np.all(np.abs(c.cmd) <= 1.0)
+
+
+def test_skipped_zero_point_and_leak_ufuncs_give_the_same_bits_as_the_full_formula():
+    from rtc.controller import mfilt_update
+
+    rng = np.random.default_rng(5)
+    n = 64
+    c = ModalController(n, gain=0.37, leak=0.0, limit=1e6)
+    assert c._zp_arg is None and c._oml_arg is None  # the fast branch is the one under test
+    c.loop_on()
+    ref = np.zeros(n, np.float32)
+    ones, zeros = np.ones(n, np.float32), np.zeros(n, np.float32)
+    lim = np.full(n, 1e6, np.float32)
+    for _ in range(20):
+        m = rng.standard_normal(n).astype(np.float32) * 50
+        c.update(m)
+        mfilt_update(ref, m, zeros, c.effective("gain_mult"), ones, lim, -lim, np.zeros(n, np.int64),
+                     np.empty(n, np.float32), np.empty(n, bool))
+        np.testing.assert_array_equal(c.cmd, ref)
+    c.set("leak", 0.1)  # a leak (or a zero point) brings its ufunc back
+    c.set("zeropoint", np.full(n, 2.0, np.float32))
+    assert c._zp_arg is c.zeropoint and c._oml_arg is not None

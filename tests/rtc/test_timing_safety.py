@@ -32,6 +32,22 @@ def test_overruns_count_streaks():
     assert t.statistics().window == 4
 
 
+def test_stage_percentiles_match_numpy_and_last_window_wraps_the_ring():
+    rng = np.random.default_rng(3)
+    for n in (1, 2, 9, 1001):
+        v = rng.integers(1_000, 10_000_000, n)
+        s = stage_statistics(v)
+        ref = np.percentile(v / 1e3, [50, 90, 99, 99.9])
+        np.testing.assert_allclose([s.median_us, s.p90_us, s.p99_us, s.p999_us], ref, rtol=1e-12)
+        assert s.max_us == v.max() / 1e3
+    t = LoopTimer(ring_size=10)
+    for i in range(23):  # the ring holds frames 13..22; frame i has total = i
+        t.record(0, 0, 0, 0, 0, 0, i, 0)
+    np.testing.assert_array_equal(t.window("total", last=5), [18, 19, 20, 21, 22])  # wraps at the end of the ring
+    np.testing.assert_array_equal(t.window("total", last=2), [21, 22])  # does not
+    assert sorted(t.window("total")) == list(range(13, 23))
+
+
 def test_empty_statistics_are_zero():
     assert stage_statistics(np.zeros(0, np.int64)).max_us == 0.0
 
