@@ -125,6 +125,12 @@ class RtcLoop:
         # (topic, payload) for the telemetry socket: parameter changes and loop events; appended from any
         # thread (deque appends are atomic), drained by the control server
         self.events: collections.deque = collections.deque(maxlen=4096)
+        # The control thread's telemetry snapshot needs the GIL for ~0.1 ms: it asks for the next frame
+        # boundary (snapshot_request) and the loop sets frame_done after that frame's outputs, so the work runs
+        # while the loop waits for its next frame instead of stalling it mid-frame (measured: at 2 kHz with
+        # the CNN, snapshots at random times cost ~one missed frame each).
+        self.snapshot_request = False
+        self.frame_done = threading.Event()
         self.fallback = None  # (engine, preprocessor, label), loaded and warm before the loop starts
         if cfg.safety.fallback_engine:
             fb = self._load_engine(cfg.safety.fallback_engine)
@@ -144,6 +150,7 @@ class RtcLoop:
         self._spin_ns = int(cfg.input.spin_us * 1e3)
         self._period_ns = 0  # running estimate of the input frame period (spin wait)
         self._last_writetime = 0
+        self._last_grid_cnt0 = 0
         self._grid_ns = 0  # predicted write time of the last frame on the camera's schedule
         self.streams: dict[str, Stream] = {}
         self.reader = None
@@ -364,6 +371,9 @@ class RtcLoop:
             tv *= 1e-3
             timing.write(tv, atime=frame.atime_ns, trigger=trigger)
         self.last_cnt0 = frame.cnt0
+        if self.snapshot_request:
+            self.snapshot_request = False
+            self.frame_done.set()
         return True
 
     def _next_frame(self, r, out: np.ndarray):
@@ -396,20 +406,25 @@ class RtcLoop:
             return r.read(out=out, timeout=timeout)  # late or lost: back to the semaphore
 
     def _timed(self, frame):
-        """Track the camera's frame grid (for the spin wait) from the frames' write times.
+        """Track the camera's frame grid (for the spin wait) from the frames' write times and counters.
 
-        The period is a running mean of the intervals; the grid follows the earliest arrivals (a late frame
-        does not move the next frame's due time, an early one pulls the grid back), so a camera on a fixed
-        schedule is predicted even when some frames are posted late.
+        The period is a running mean of the intervals divided by the ``cnt0`` step (so frames the loop missed
+        do not stretch it: a longer period would make the loop sleep past the next frame and miss more); the
+        grid follows the earliest arrivals (a late frame does not move the next frame's due time, an early
+        one pulls the grid back), so a camera on a fixed schedule is predicted even when some frames are late.
         """
-        wt = frame.writetime_ns
-        if self._last_writetime:
-            dt = wt - self._last_writetime
+        wt, c = frame.writetime_ns, frame.cnt0
+        n = c - self._last_grid_cnt0
+        if self._last_writetime and n > 0:
+            dt = (wt - self._last_writetime) // n
             if 0 < dt < 1_000_000_000:
                 self._period_ns = dt if not self._period_ns else (self._period_ns * 15 + dt) // 16
-        self._last_writetime = wt
-        grid = self._grid_ns + self._period_ns if self._grid_ns else wt
-        self._grid_ns = wt if wt < grid or wt - grid > 4 * self._period_ns else grid + (wt - grid) // 16
+        else:
+            n = 1
+        self._last_writetime, self._last_grid_cnt0 = wt, c
+        period = self._period_ns
+        grid = self._grid_ns + n * period if self._grid_ns else wt
+        self._grid_ns = wt if wt < grid or wt - grid > 4 * period else grid + (wt - grid) // 16
         return frame
 
     def _post_after_error(self) -> None:

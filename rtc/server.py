@@ -175,7 +175,21 @@ class ControlServer:
                 self._publish_events()
                 if time.monotonic() >= next_pub:
                     next_pub = time.monotonic() + period
+                    self._await_frame_boundary()
                     self._publish()
+
+    def _await_frame_boundary(self, timeout: float = 0.01) -> bool:
+        """Block until the loop has finished a frame (then it waits for the next one), at most ``timeout``.
+
+        The snapshot is computed in that gap, not while the loop needs the GIL; a loop without frames (stopped,
+        no camera) just costs the timeout.
+        """
+        lp = self.loop
+        lp.frame_done.clear()
+        lp.snapshot_request = True
+        done = lp.frame_done.wait(timeout)
+        lp.snapshot_request = False
+        return done
 
     def _publish_events(self) -> None:
         """Send the loop's queued parameter changes and events (topics ``param``, ``event``) as they come."""

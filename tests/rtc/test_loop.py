@@ -254,3 +254,33 @@ def test_spin_longer_than_the_period_polls_all_the_time_and_sees_every_frame(run
     assert _wait(lambda: loop.last_cnt0 == first + 40)
     assert loop._spin_ns >= loop._period_ns > 0  # the never-block branch was taken once the period was known
     assert loop.reader.missed_frames == 0 and loop.timer.timeouts == 0
+
+
+def test_telemetry_snapshots_wait_for_a_frame_boundary(running, kit):
+    from rtc.server import ControlServer
+
+    loop, cam, names, post = running()
+    server = ControlServer(loop, "inproc://unused-rep", "")  # not started: only its boundary wait is used
+    t0 = time.monotonic()
+    assert server._await_frame_boundary(0.05) is False  # no frame: the wait gives up after its timeout
+    assert time.monotonic() - t0 >= 0.05 and not loop.snapshot_request
+    n = loop.timer.frames
+    th = threading.Thread(target=lambda: (time.sleep(0.02), cam.write(kit.reference_raw)))
+    th.start()
+    assert server._await_frame_boundary(2.0) is True  # woken by the frame, after its outputs were written
+    assert loop.timer.frames == n + 1
+    th.join()
+    server.stop()
+
+
+def test_missed_frames_do_not_stretch_the_learnt_camera_period(running):
+    from types import SimpleNamespace
+
+    loop, *_ = running()  # spin_us 0: the loop thread itself never calls _timed
+    period = 500_000
+    cnt0 = 0
+    for k in range(200):
+        cnt0 += 3 if k % 2 else 1  # every other read skips two frames (a loop that falls behind)
+        loop._timed(SimpleNamespace(writetime_ns=10**12 + cnt0 * period, cnt0=cnt0))
+    assert abs(loop._period_ns - period) < 1_000
+    assert loop._grid_ns == 10**12 + cnt0 * period  # on the camera's grid, not behind it
