@@ -170,6 +170,7 @@ class ControlServer:
                     data = self._rep.recv(zmq.NOBLOCK)
                 except zmq.ZMQError:
                     continue
+                self._await_frame_boundary()  # decode, act and encode while the loop waits for a frame
                 self._rep.send(self.handle(data))
             if self._pub is not None:
                 self._publish_events()
@@ -181,8 +182,8 @@ class ControlServer:
     def _await_frame_boundary(self, timeout: float = 0.01) -> bool:
         """Block until the loop has finished a frame (then it waits for the next one), at most ``timeout``.
 
-        The snapshot is computed in that gap, not while the loop needs the GIL; a loop without frames (stopped,
-        no camera) just costs the timeout.
+        Requests and snapshots are handled in that gap, not while the loop needs the GIL; a loop without frames
+        (stopped, no camera) just costs the timeout.
         """
         lp = self.loop
         lp.frame_done.clear()
