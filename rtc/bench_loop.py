@@ -50,6 +50,8 @@ def _build_parser() -> argparse.ArgumentParser:
                    help="input.spin_us of the loop: block, then poll cnt0 this long before each frame (default 0)")
     p.add_argument("--writer-spin-us", type=float, default=250.0,
                    help="the camera process sleeps until this long before each frame, then spins (default 250)")
+    p.add_argument("--writer-fifo", type=int, default=None,
+                   help="SCHED_FIFO priority of the camera process (default: --fifo's; only when on its own CPU)")
     p.add_argument("--telemetry-hz", type=float, default=5.0, help="telemetry PUB rate of the daemon (default 5)")
     p.add_argument("--probe-s", type=float, default=10.0,
                    help="seconds of the machine baseline probes on the loop CPU before the cases (0: skip; default 10)")
@@ -135,7 +137,7 @@ def _representative_cnn(directory: Path, kit) -> Path:
 
 def run_case(rate_hz: float, engine_name: str, engine_path: Path, kit, frames: int, warmup: int,
              loop_cpu: int | None, writer_cpu: int | None, fifo: int, workdir: Path, spin_us: float = 0.0,
-             telemetry_hz: float = 5.0, writer_spin_us: float = 250.0) -> dict:
+             telemetry_hz: float = 5.0, writer_spin_us: float = 250.0, writer_fifo: int | None = None) -> dict:
     """Run one case and return its result row (µs)."""
     import conftree
     from rtc.config import LoopConfig
@@ -163,7 +165,9 @@ def run_case(rate_hz: float, engine_name: str, engine_path: Path, kit, frames: i
     ready, start, result = ctx.Event(), ctx.Event(), ctx.Queue()
     total = frames + warmup
     writer = ctx.Process(target=_camera_writer, args=(str(shm), "bcam", kit.frame_shape, rate_hz, total,
-                                                      writer_cpu, fifo if writer_cpu != loop_cpu else 0,
+                                                      writer_cpu,
+                                                      (fifo if writer_fifo is None else writer_fifo)
+                                                      if writer_cpu != loop_cpu else 0,
                                                       ready, start, result, writer_spin_us), daemon=True)
     writer.start()
     if not ready.wait(60):
@@ -301,7 +305,8 @@ def main(argv: list[str] | None = None) -> int:
             paths["cnn"] = model
         print(f"machine: {_machine()}\nversions: {_versions()}\nsettings: P={kit_kw['p']} n_modes="
               f"{kit_kw['n_modes']} n_act={kit_kw['n_act']}, {args.frames} frames (+{args.warmup} warm-up) per "
-              f"case, loop CPU {loop_cpu}, writer CPU {writer_cpu}, SCHED_FIFO {args.fifo or 'off'}, "
+              f"case, loop CPU {loop_cpu}, writer CPU {writer_cpu}, SCHED_FIFO {args.fifo or 'off'} (camera "
+              f"{(args.fifo if args.writer_fifo is None else args.writer_fifo) or 'off'}), "
               f"spin {args.spin_us:g} µs, camera spin {args.writer_spin_us:g} µs, telemetry {args.telemetry_hz:g} Hz, "
               f"ORT threads 1, CNN: {paths.get('cnn', '-')} ({origin or '-'})", flush=True)
         stalls = None
@@ -316,7 +321,7 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"running {name} @ {rate:g} Hz ...", file=sys.stderr, flush=True)
                 rows.append(run_case(rate, name, paths[name], kit, args.frames, args.warmup, loop_cpu,
                                      writer_cpu, args.fifo, work, args.spin_us, args.telemetry_hz,
-                                     args.writer_spin_us))
+                                     args.writer_spin_us, args.writer_fifo))
     hdr = (f"{'case':<18}{'frames':>8}{'missed':>8}{'median':>9}{'p99':>9}{'p99.9':>9}{'max':>9}"
            f"{'infer':>9}{'overhead':>10}{'late':>6}  (µs; late = camera posts > 1 period late)")
     print(hdr)
