@@ -52,10 +52,21 @@ def _build_parser() -> argparse.ArgumentParser:
                    help="the camera process sleeps until this long before each frame, then spins (default 250)")
     p.add_argument("--writer-fifo", type=int, default=None,
                    help="SCHED_FIFO priority of the camera process (default: --fifo's; only when on its own CPU)")
+    p.add_argument("--in-process", action="store_true",
+                   help="also run each engine with the camera in the loop's thread (no wake-up: the CPU-cost floor)")
     p.add_argument("--telemetry-hz", type=float, default=5.0, help="telemetry PUB rate of the daemon (default 5)")
     p.add_argument("--probe-s", type=float, default=10.0,
                    help="seconds of the machine baseline probes on the loop CPU before the cases (0: skip; default 10)")
     return p
+
+
+def _camera_frames(shape: tuple) -> list:
+    """32 noisy pupil frames (seeded) the synthetic camera cycles through."""
+    from rtc.synthetic import pupil_frame
+
+    rng = np.random.default_rng(0)
+    base = pupil_frame(shape[0] // 2)
+    return [np.clip(base * (1 + 0.05 * rng.standard_normal(shape)), 0, None).astype(np.float32) for _ in range(32)]
 
 
 def _camera_writer(shm_dir: str, name: str, shape: tuple, rate_hz: float, n_frames: int, cpu: int | None,
@@ -73,14 +84,10 @@ def _camera_writer(shm_dir: str, name: str, shape: tuple, rate_hz: float, n_fram
             except OSError:
                 pass
     from rtc.rtsettings import set_timer_slack
-    from rtc.synthetic import pupil_frame
     from streams import Stream
 
     set_timer_slack(1)  # its sleeps end on time (a normal thread's may end 50 µs late)
-    rng = np.random.default_rng(0)
-    base = pupil_frame(shape[0] // 2)
-    frames = [np.clip(base * (1 + 0.05 * rng.standard_normal(shape)), 0, None).astype(np.float32)
-              for _ in range(32)]
+    frames = _camera_frames(shape)
     s = Stream.create(name, shape, np.float32)
     ready.set()
     start.wait(60)
@@ -135,17 +142,13 @@ def _representative_cnn(directory: Path, kit) -> Path:
     return Path(report["files"]["fp32"])
 
 
-def run_case(rate_hz: float, engine_name: str, engine_path: Path, kit, frames: int, warmup: int,
-             loop_cpu: int | None, writer_cpu: int | None, fifo: int, workdir: Path, spin_us: float = 0.0,
-             telemetry_hz: float = 5.0, writer_spin_us: float = 250.0, writer_fifo: int | None = None) -> dict:
-    """Run one case and return its result row (µs)."""
+def _bench_config(engine_name: str, engine_path: Path, kit, workdir: Path, tag: str, frames: int, spin_us: float,
+                  telemetry_hz: float, loop_cpu: int | None, fifo: int):
+    """The daemon config of one case and its own stream directory (MILK_SHM_DIR is set to it)."""
     import conftree
     from rtc.config import LoopConfig
-    from rtc.loop import RtcLoop
-    from rtc.rtsettings import apply_realtime, gc_on
-    from rtc.server import ControlServer
 
-    shm = workdir / f"shm_{engine_name}_{int(rate_hz)}"
+    shm = workdir / f"shm_{tag}"
     shm.mkdir()
     os.environ["MILK_SHM_DIR"] = str(shm)
     cfg = conftree.from_dict(LoopConfig, {
@@ -155,12 +158,81 @@ def run_case(rate_hz: float, engine_name: str, engine_path: Path, kit, frames: i
         "controller": {"gain": 0.1, "leak": 0.01, "limit_nm": 1e5, "loop_on_at_start": True},
         "dm": {"m2c": str(kit.m2c_path), "prefix": "bdm"},
         "safety": {"enabled": False},
-        "control": {"endpoint": f"ipc://{workdir}/ctl_{engine_name}_{int(rate_hz)}",
-                    "telemetry_endpoint": f"ipc://{workdir}/tel_{engine_name}_{int(rate_hz)}",
+        "control": {"endpoint": f"ipc://{workdir}/ctl_{tag}", "telemetry_endpoint": f"ipc://{workdir}/tel_{tag}",
                     "telemetry_hz": telemetry_hz, "stats_ring": frames},
         "realtime": {"cpus": [] if loop_cpu is None else [loop_cpu], "sched_fifo_priority": fifo,
                      "gc_freeze": True},
     })
+    return cfg, shm
+
+
+def _row(loop, case: str, rate_hz: float, engine_name: str, engine_path: Path, spin_us: float, missed: int,
+         late: int) -> dict:
+    """The result row of a finished case (µs), from the loop's own stage ring."""
+    t = loop.timer
+    tot = t.window("total")
+    overhead = tot - t.window("inference")
+    st = t.statistics()
+    row = {
+        "case": case, "rate_hz": rate_hz, "engine": engine_name, "spin_us": spin_us,
+        "median_us": st.stages["total"].median_us, "p99_us": st.stages["total"].p99_us,
+        "p999_us": st.stages["total"].p999_us, "max_us": st.stages["total"].max_us,
+        "missed_frames": int(missed), "frames": int(t.frames),
+        "overhead_median_us": float(np.median(overhead) / 1e3) if overhead.size else 0.0,
+        "overhead_p99_us": float(np.percentile(overhead, 99) / 1e3) if overhead.size else 0.0,
+        "stages": {k: v.as_dict() for k, v in st.stages.items()},
+        "writer_late_posts": late, "provider": getattr(loop.engine, "provider", "?"),
+        "model": str(engine_path),
+    }
+    row["_total_us"] = tot / 1e3
+    return row
+
+
+def run_in_process(engine_name: str, engine_path: Path, kit, frames: int, warmup: int, workdir: Path) -> dict:
+    """Camera and loop in one thread (write a frame, step): the daemon's CPU cost without any wake-up.
+
+    The same loop, streams and stages as :func:`run_case`; ``wake`` is then only the reader's copy (and the
+    rest of the camera's write), so overhead here is the floor the cross-process cases start from.
+    """
+    from rtc.loop import RtcLoop
+    from rtc.rtsettings import gc_off, gc_on
+    from streams import Stream
+
+    try:  # never busy at SCHED_FIFO (left by an earlier case): the kernel would throttle it 50 ms a second
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except OSError:
+        pass
+    cfg, _ = _bench_config(engine_name, engine_path, kit, workdir, f"{engine_name}_inproc", frames, 0.0, 5.0, None, 0)
+    cam = Stream.create("bcam", kit.frame_shape, np.float32)
+    images = _camera_frames(kit.frame_shape)
+    loop = RtcLoop(cfg)
+    try:
+        loop.open_streams()
+        loop.controller.loop_on()
+        gc_off()
+        for k in range(warmup + frames):
+            if k == warmup:
+                loop.timer.reset()
+            cam.write(images[k & 31])
+            loop.step()
+        return _row(loop, f"{engine_name}@in-process", 0.0, engine_name, engine_path, 0.0,
+                    loop.reader.missed_frames, 0)
+    finally:
+        gc_on()
+        loop.shutdown()
+        cam.close()
+
+
+def run_case(rate_hz: float, engine_name: str, engine_path: Path, kit, frames: int, warmup: int,
+             loop_cpu: int | None, writer_cpu: int | None, fifo: int, workdir: Path, spin_us: float = 0.0,
+             telemetry_hz: float = 5.0, writer_spin_us: float = 250.0, writer_fifo: int | None = None) -> dict:
+    """Run one case and return its result row (µs)."""
+    from rtc.loop import RtcLoop
+    from rtc.rtsettings import apply_realtime, gc_on
+    from rtc.server import ControlServer
+
+    cfg, shm = _bench_config(engine_name, engine_path, kit, workdir, f"{engine_name}_{int(rate_hz)}", frames,
+                             spin_us, telemetry_hz, loop_cpu, fifo)
     ctx = mp.get_context("spawn")
     ready, start, result = ctx.Event(), ctx.Event(), ctx.Queue()
     total = frames + warmup
@@ -210,24 +282,8 @@ def run_case(rate_hz: float, engine_name: str, engine_path: Path, kit, frames: i
         writer.join(10)
         missed = loop.reader.missed_frames - state["missed0"]
         loop.shutdown()
-    t = loop.timer
-    tot = t.window("total")
-    overhead = tot - t.window("inference")
-    st = t.statistics()
-    row = {
-        "case": f"{engine_name}@{rate_hz:g}Hz" + (f"+spin{spin_us:g}" if spin_us else ""), "rate_hz": rate_hz,
-        "engine": engine_name, "spin_us": spin_us,
-        "median_us": st.stages["total"].median_us, "p99_us": st.stages["total"].p99_us,
-        "p999_us": st.stages["total"].p999_us, "max_us": st.stages["total"].max_us,
-        "missed_frames": int(missed), "frames": int(t.frames),
-        "overhead_median_us": float(np.median(overhead) / 1e3) if overhead.size else 0.0,
-        "overhead_p99_us": float(np.percentile(overhead, 99) / 1e3) if overhead.size else 0.0,
-        "stages": {k: v.as_dict() for k, v in st.stages.items()},
-        "writer_late_posts": late, "provider": getattr(loop.engine, "provider", "?"),
-        "model": str(engine_path),
-    }
-    row["_total_us"] = tot / 1e3
-    return row
+    case = f"{engine_name}@{rate_hz:g}Hz" + (f"+spin{spin_us:g}" if spin_us else "")
+    return _row(loop, case, rate_hz, engine_name, engine_path, spin_us, missed, late)
 
 
 def _machine() -> str:
@@ -322,6 +378,10 @@ def main(argv: list[str] | None = None) -> int:
                 rows.append(run_case(rate, name, paths[name], kit, args.frames, args.warmup, loop_cpu,
                                      writer_cpu, args.fifo, work, args.spin_us, args.telemetry_hz,
                                      args.writer_spin_us, args.writer_fifo))
+        if args.in_process:
+            for name in names:
+                print(f"running {name} in process ...", file=sys.stderr, flush=True)
+                rows.append(run_in_process(name, paths[name], kit, args.frames, args.warmup, work))
     hdr = (f"{'case':<18}{'frames':>8}{'missed':>8}{'median':>9}{'p99':>9}{'p99.9':>9}{'max':>9}"
            f"{'infer':>9}{'overhead':>10}{'late':>6}  (µs; late = camera posts > 1 period late)")
     print(hdr)

@@ -14,10 +14,12 @@ from rtc import bench_loop
 def test_bench_loop_writes_json_rows(tmp_path):
     out = tmp_path / "b.json"
     rc = bench_loop.main(["--frames", "300", "--warmup", "50", "--rates", "500", "--engines", "linear",
-                          "--probe-s", "0.4", "--json", str(out)])
+                          "--probe-s", "0.4", "--in-process", "--json", str(out)])
     assert rc == 0
     rows = json.loads(out.read_text())
-    assert len(rows) == 1
+    assert [r["case"] for r in rows] == ["linear@500Hz", "linear@in-process"]
+    inproc = rows[1]  # camera and loop in one thread: every frame processed, none missed
+    assert inproc["frames"] == 300 and inproc["missed_frames"] == 0 and inproc["overhead_median_us"] > 0
     r = rows[0]
     for key in ("case", "rate_hz", "engine", "median_us", "p99_us", "p999_us", "max_us", "missed_frames", "frames"):
         assert key in r
