@@ -382,11 +382,8 @@ class RtcLoop:
         The camera's period and frame grid are learnt by :meth:`_timed`, which :meth:`step` calls after the DM
         post (off the frame -> DM path)."""
         timeout = self.cfg.input.trigger_timeout_s
-        spin_ns = self._spin_ns
-        if not spin_ns:
-            return r.read(out=out, timeout=timeout)
-        period = self._period_ns
-        if not period:  # still learning the camera's period
+        spin_ns, period = self._spin_ns, self._period_ns
+        if not spin_ns or not period:  # semaphore wait, or still learning the camera's period
             return r.read(out=out, timeout=timeout)
         if spin_ns >= period:  # never block: the CPU is the loop's
             try:

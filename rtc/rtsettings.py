@@ -67,7 +67,6 @@ def timer_slack() -> int:
 def lock_memory() -> bool:
     """mlockall(MCL_CURRENT | MCL_FUTURE), or MCL_CURRENT only when the memlock limit is finite and we are
     not root (future allocations would then fail once the limit is reached); False (logged) if refused."""
-    libc = _libc
     flags = MCL_CURRENT | MCL_FUTURE
     try:
         import resource
@@ -77,7 +76,7 @@ def lock_memory() -> bool:
             flags = MCL_CURRENT
     except (ImportError, OSError):
         flags = MCL_CURRENT
-    if libc.mlockall(flags) != 0:
+    if _libc.mlockall(flags) != 0:
         err = ctypes.get_errno()
         log.warning("mlockall refused (%s): memory may page; raise LimitMEMLOCK (systemd) or run with "
                     "CAP_IPC_LOCK", os.strerror(err))

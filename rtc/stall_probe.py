@@ -94,21 +94,13 @@ def wake_probe(seconds: float, rate_hz: float = 2000.0) -> dict:
 
 
 def _child(seconds: float, cpu: int | None, fifo: int, out) -> None:
-    if cpu is not None:
-        try:
-            os.sched_setaffinity(0, {cpu})
-        except OSError:
-            pass
-    from rtc.rtsettings import set_timer_slack
+    # the loop thread's settings (rtc.rtsettings), so the probes measure what the loop gets
+    from rtc.rtsettings import set_affinity, set_fifo, set_timer_slack
 
-    set_timer_slack(1)  # as the loop thread (realtime.timer_slack_ns): the sleep probe sees the raw wake-up
-    applied = False
-    if fifo:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo))
-            applied = True
-        except OSError:
-            pass
+    if cpu is not None:
+        set_affinity([cpu], "stall probe")
+    set_timer_slack(1)  # as realtime.timer_slack_ns: the sleep probe sees the raw wake-up
+    applied = set_fifo(fifo) if fifo else False
     res = {"cpu": cpu, "sched_fifo": fifo if applied else 0, "spin": probe(seconds / 2),
            "sleep": wake_probe(seconds / 2)}
     out.put(res)

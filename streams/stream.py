@@ -55,16 +55,6 @@ _atime_memo: tuple = (None, (0, 0))
 _trigger_memo: tuple = (None, (0, 0, 0, 0, 0))
 
 
-def _memo_atime(key: int, words: tuple) -> None:
-    global _atime_memo
-    _atime_memo = (key, words)
-
-
-def _memo_trigger(key: tuple, words: tuple) -> None:
-    global _trigger_memo
-    _trigger_memo = (key, words)
-
-
 class Stream:
     """A mapped ImageStreamIO 2.00 stream. Use :meth:`create` (writer) or :meth:`open`; not the constructor.
 
@@ -405,6 +395,7 @@ class Stream:
         self._finish(md, atime, cnt1, trigger)
 
     def _finish(self, md: Metadata, atime: int | None, cnt1: int | None, trigger: Trigger | None) -> int:
+        global _atime_memo, _trigger_memo
         t = _clock_ns(CLOCK_ISIO)
         if self._cb is not None:
             self._write_cb(md, t, atime, cnt1)
@@ -417,7 +408,7 @@ class Stream:
             key, a = _atime_memo
             if key is not atime:
                 a = divmod(int(atime), _NS)
-                _memo_atime(atime, a)
+                _atime_memo = (atime, a)
             _TIMES.pack_into(mm, _ATIME_OFF, a[0] & _M64, a[1], sec & _M64, nsec)
         if cnt1 is not None:
             md.cnt1 = cnt1
@@ -426,7 +417,7 @@ class Stream:
             if key is not trigger:
                 p_sec, p_nsec = divmod(int(trigger[3]), _NS)
                 v = (int(trigger[0]) & _M64, p_sec & _M64, p_nsec, int(trigger[2]) & _M32, int(trigger[1]) & _M64)
-                _memo_trigger(trigger, v)
+                _trigger_memo = (trigger, v)
             # the whole streamproctrace[0] in one store; triggermode SEMAPHORE (3), triggerstatus RECEIVED (2)
             _TRACE.pack_into(mm, self._trace_off, 3, self._pid & _M32, v[0], v[1], v[2], sec & _M64, nsec, v[3], 2,
                              v[4])
