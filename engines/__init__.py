@@ -29,7 +29,7 @@ from engines.errors import (
 )
 from engines.linear_engine import LinearEngine, save_linear
 from engines.metadata import ModelMetadata
-from engines.preprocess import PreprocessParams, Preprocessor, normalise_reference
+from engines.preprocess import Preprocessor, PreprocessParams, normalise_reference
 
 __all__ = [
     "Engine",

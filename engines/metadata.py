@@ -10,12 +10,14 @@ build its :class:`~engines.preprocess.Preprocessor` from the model alone.
 from __future__ import annotations
 
 import json
+import subprocess
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from engines.errors import MetadataError
 from engines.preprocess import PreprocessParams
 
-__all__ = ["METADATA_VERSION", "ModelMetadata"]
+__all__ = ["METADATA_VERSION", "ModelMetadata", "code_version"]
 
 METADATA_VERSION = 1
 _REQUIRED = ("input_shape", "n_modes", "basis_id", "training_data_hash", "code_version", "precision")
@@ -139,3 +141,23 @@ class ModelMetadata:
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise MetadataError(f"{source}: bad metadata ({type(exc).__name__}: {exc})") from None
+
+
+def code_version() -> str:
+    """The ``code_version`` every model file records: package version, plus the git commit of the source tree
+    when it is a checkout (``0.1.0+g1234abc``, ``.dirty`` when tracked files are modified)."""
+    from importlib import metadata
+
+    try:
+        version = metadata.version("upwfs-rtc")
+    except metadata.PackageNotFoundError:
+        version = "0+unknown"
+    root = Path(__file__).resolve().parents[1]
+    try:
+        rev = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True,
+                             text=True, timeout=5, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=5).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return version
+    return f"{version}+g{rev}" + (".dirty" if dirty else "") if rev else version

@@ -26,7 +26,7 @@ import numpy as np
 
 from engines.errors import InputShapeError, LowFluxError
 
-__all__ = ["PreprocessParams", "Preprocessor", "normalise_reference"]
+__all__ = ["PreprocessParams", "Preprocessor", "input_valid_mask", "normalise_reference"]
 
 
 def _b64(a: np.ndarray) -> dict:
@@ -323,3 +323,11 @@ class Preprocessor:
             except LowFluxError as exc:
                 raise LowFluxError(f"frame {i}: {exc}", exc.flux) from None
         return out
+
+
+def input_valid_mask(input_shape: tuple[int, int, int], border: int = 2) -> np.ndarray:
+    """(4, P, P) bool: the engine-input pixels inside the zero border, which the preprocessing never zeroes (the
+    columns a control matrix keeps, the pixels the CNN's linear path reads)."""
+    mask = np.zeros(input_shape, bool)
+    mask[:, border : input_shape[1] - border, border : input_shape[2] - border] = True
+    return mask

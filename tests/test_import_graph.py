@@ -1,5 +1,10 @@
-"""The packages import one way: streams and conftree at the bottom, engines beside them, sim_hw on streams,
-rtc on top. Heavy or training-only libraries stay out of the real-time path."""
+"""The packages import one way, and no module imports itself back through a cycle.
+
+Package rules (no path lists): streams and conftree at the bottom, engines beside them, sim_hw on streams; in
+rtc the daemon and the recorder use no simulator, offline work (data, calibration, training, evaluation) may,
+the demo and the benchmarks compose those, and the CLI may use everything. Heavy or training-only libraries stay
+out of the real-time path at module level.
+"""
 
 from __future__ import annotations
 
@@ -9,62 +14,154 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-OURS = {"streams", "engines", "sim_hw", "rtc", "conftree"}
+TOP = ("streams", "engines", "sim_hw", "rtc", "conftree")
 
-ALLOWED = {
+# unit -> the other units it may import. A unit is a top-level package, or a subpackage of rtc; "rtc" alone
+# is rtc's own top-level modules (errors, paths).
+BASE = {"streams", "engines", "conftree"}
+ALLOWED: dict[str, set[str]] = {
     "conftree": set(),
     "streams": set(),
     "engines": {"conftree"},
     "sim_hw": {"streams", "conftree"},
-    "rtc": {"streams", "engines", "conftree", "sim_hw"},
+    "rtc": {"engines"},
+    "rtc.daemon": BASE | {"rtc"},
+    "rtc.record": BASE | {"rtc"},
+    "rtc.offline": BASE | {"sim_hw", "rtc"},
+    "rtc.demo": BASE | {"sim_hw", "rtc", "rtc.daemon", "rtc.record", "rtc.offline"},
+    "rtc.bench": BASE | {"sim_hw", "rtc", "rtc.daemon", "rtc.record", "rtc.offline"},
+    "rtc.cli": BASE | {"sim_hw", "rtc", "rtc.daemon", "rtc.record", "rtc.offline", "rtc.demo", "rtc.bench"},
 }
-# Orchestration modules of rtc that may drive the simulator directly (everything else reaches it via streams).
-RTC_MAY_IMPORT_SIM = ("rtc/demo", "rtc/datagen", "rtc/calibrate", "rtc/eval", "rtc/evaluate", "rtc/train_cli")
-# Modules on the control computer's path never import these at all.
+# Never imported at module level by the units on the control computer's path.
 TRAINING_ONLY = {"torch", "onnx", "matplotlib", "hcipy"}
+CONTROL_PATH = {"streams", "engines", "rtc", "rtc.daemon", "rtc.record", "rtc.cli", "conftree"}
 
 
-def _imports(path: Path) -> list[tuple[str, bool]]:
-    """(top-level module, imported at module level?) for every import in the file."""
+def _module_name(path: Path) -> str:
+    parts = list(path.relative_to(ROOT).with_suffix("").parts)
+    if parts[-1] == "__init__":
+        parts.pop()
+    return ".".join(parts)
+
+
+MODULES = {
+    _module_name(p): p for top in TOP for p in sorted((ROOT / top).rglob("*.py")) if ".venv" not in p.parts
+}
+
+
+def _unit(module: str) -> str:
+    parts = module.split(".")
+    if parts[0] == "rtc" and len(parts) > 1 and f"rtc.{parts[1]}" in ALLOWED:
+        return f"rtc.{parts[1]}"
+    if parts[0] == "engines" and len(parts) > 1 and parts[1] == "training":
+        return "engines"
+    return parts[0]
+
+
+def _imports(module: str) -> list[tuple[str, bool]]:
+    """(imported module, at module level?) for every import statement of ``module``, resolved to our modules
+    where ``from package import name`` names a submodule."""
+    path = MODULES[module]
     tree = ast.parse(path.read_text(), filename=str(path))
     top_level = {id(node) for node in tree.body}
+    package = module if path.name == "__init__.py" else module.rpartition(".")[0]
     found = []
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
-            names = [a.name for a in node.names]
-        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
-            names = [node.module]
+            targets = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                anchor = package.split(".")[: len(package.split(".")) - node.level + 1]
+                base = ".".join(anchor + ([base] if base else []))
+            targets = [f"{base}.{a.name}" if f"{base}.{a.name}" in MODULES else base for a in node.names]
         else:
             continue
-        found += [(n.split(".")[0], id(node) in top_level) for n in names]
+        found += [(t, id(node) in top_level) for t in targets]
     return found
 
 
-def _modules(package: str) -> list[Path]:
-    return sorted((ROOT / package).rglob("*.py"))
-
-
-@pytest.mark.parametrize("package", sorted(ALLOWED))
-def test_package_imports_point_one_way(package):
+@pytest.mark.parametrize("unit", sorted(ALLOWED))
+def test_units_import_one_way(unit):
     bad = []
-    for path in _modules(package):
-        rel = path.relative_to(ROOT).as_posix()
-        for name, _ in _imports(path):
-            if name in OURS and name != package and name not in ALLOWED[package]:
-                bad.append(f"{rel} imports {name}")
-            if package == "rtc" and name == "sim_hw" and not rel.startswith(RTC_MAY_IMPORT_SIM):
-                bad.append(f"{rel} imports sim_hw (only orchestration modules may; use streams)")
-    assert not bad, "\n".join(bad)
-
-
-def test_runtime_path_never_imports_training_libraries_at_module_level():
-    bad = []
-    for package in ("streams", "engines", "rtc"):
-        for path in _modules(package):
-            rel = path.relative_to(ROOT).as_posix()
-            if rel.startswith(("engines/training", "rtc/train_cli", "rtc/export_cli", "rtc/eval")):
+    for module in MODULES:
+        if _unit(module) != unit:
+            continue
+        for target, _ in _imports(module):
+            if target.split(".")[0] not in TOP:
                 continue
-            for name, module_level in _imports(path):
-                if name in TRAINING_ONLY and module_level:
-                    bad.append(f"{rel} imports {name} at module level")
+            other = _unit(target)
+            if other != unit and other not in ALLOWED[unit]:
+                bad.append(f"{module} imports {target} ({unit} may not import {other})")
     assert not bad, "\n".join(bad)
+
+
+def test_control_path_never_imports_training_libraries_at_module_level():
+    bad = []
+    for module in MODULES:
+        if _unit(module) not in CONTROL_PATH or module.startswith("engines.training"):
+            continue
+        for target, module_level in _imports(module):
+            if target.split(".")[0] in TRAINING_ONLY and module_level:
+                bad.append(f"{module} imports {target} at module level")
+    assert not bad, "\n".join(bad)
+
+
+def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """Strongly connected components with more than one module (Tarjan, iterative)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    on_stack: set[str] = set()
+    stack: list[str] = []
+    found = []
+    counter = 0
+    for root in graph:
+        if root in index:
+            continue
+        work = [(root, iter(sorted(graph[root])))]
+        index[root] = low[root] = counter
+        counter += 1
+        stack.append(root)
+        on_stack.add(root)
+        while work:
+            node, children = work[-1]
+            for child in children:
+                if child not in index:
+                    index[child] = low[child] = counter
+                    counter += 1
+                    stack.append(child)
+                    on_stack.add(child)
+                    work.append((child, iter(sorted(graph[child]))))
+                    break
+                if child in on_stack:
+                    low[node] = min(low[node], index[child])
+            else:
+                work.pop()
+                if work:
+                    low[work[-1][0]] = min(low[work[-1][0]], low[node])
+                if low[node] == index[node]:
+                    component = []
+                    while True:
+                        member = stack.pop()
+                        on_stack.discard(member)
+                        component.append(member)
+                        if member == node:
+                            break
+                    if len(component) > 1:
+                        found.append(sorted(component))
+    return found
+
+
+def test_cycle_finder_finds_a_cycle():
+    assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+    assert _cycles({"a": {"b"}, "b": set()}) == []
+
+
+def test_no_import_cycles():
+    """Every import counts, also the ones inside functions: a lazy import that closes a cycle is still one."""
+    graph: dict[str, set[str]] = {m: set() for m in MODULES}
+    for module in MODULES:
+        for target, _ in _imports(module):
+            if target in MODULES and target != module:
+                graph[module].add(target)
+    assert _cycles(graph) == []

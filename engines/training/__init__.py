@@ -6,20 +6,26 @@ Layout:
 - ``loss``     relative_rms_loss
 - ``data``     on-disk chunk format: write_chunk, completed_chunks, finalize_dataset, ChunkDataset
 - ``trainer``  TrainConfig, train, load_checkpoint
-- ``export``   export_onnx (FP32/FP16/int8 + metadata + validation), code_version, relative_rms_error
+- ``export``   export_onnx (FP32/FP16/int8 + metadata + validation), relative_rms_error
 """
 
 from __future__ import annotations
 
-from engines.training.data import ChunkDataset, completed_chunks, finalize_dataset, load_manifest, write_chunk
+from engines.training.data import (
+    ChunkDataset,
+    completed_chunks,
+    finalize_dataset,
+    load_manifest,
+    write_chunk,
+)
 
 # torch/onnx modules load on first use (PEP 562), so data-generation workers importing
 # ``engines.training.data`` never pay for (or need) torch.
 _LAZY = {
-    "code_version": "export", "export_onnx": "export", "relative_rms_error": "export",
+    "export_onnx": "export", "relative_rms_error": "export",
     "fp16_arithmetic_estimate": "export", "fp32_modules": "export", "fp32_node_names": "export",
     "relative_rms_loss": "loss",
-    "CnnReconstructor": "model", "LinearPath": "model", "UNetResidual": "model", "default_valid_mask": "model",
+    "CnnReconstructor": "model", "LinearPath": "model", "UNetResidual": "model",
     "low_rank_factors": "model",
     "TrainConfig": "trainer", "load_checkpoint": "trainer", "train": "trainer",
 }
@@ -30,9 +36,7 @@ __all__ = [
     "LinearPath",
     "TrainConfig",
     "UNetResidual",
-    "code_version",
     "completed_chunks",
-    "default_valid_mask",
     "export_onnx",
     "finalize_dataset",
     "fp16_arithmetic_estimate",

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import copy
 import json
-import subprocess
 import warnings
 from pathlib import Path
 
@@ -37,30 +36,9 @@ import torch
 from engines.metadata import ModelMetadata
 from engines.training.model import CnnReconstructor
 
-__all__ = ["code_version", "export_onnx", "fp16_arithmetic_estimate", "fp32_modules", "fp32_node_names", "relative_rms_error"]
+__all__ = ["export_onnx", "fp16_arithmetic_estimate", "fp32_modules", "fp32_node_names", "relative_rms_error"]
 
 INPUT_NAME, OUTPUT_NAME = "wfs", "modes"
-
-
-def code_version() -> str:
-    """Package version plus the git commit of the working tree (``+dirty`` if modified), best effort."""
-    try:
-        from importlib.metadata import version
-
-        v = version("upwfs-rtc")
-    except Exception:  # not installed (running from a checkout): fall back to the source tree's version
-        v = "0.1.0"
-    try:
-        root = Path(__file__).resolve().parents[2]
-        rev = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True,
-                             text=True, timeout=5).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, timeout=5).stdout.strip()
-        if rev:
-            v += f"+g{rev}" + (".dirty" if dirty else "")
-    except (OSError, subprocess.SubprocessError):
-        pass
-    return v
 
 
 def relative_rms_error(a: np.ndarray, b: np.ndarray, eps: float = 1e-12) -> float:

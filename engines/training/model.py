@@ -28,7 +28,9 @@ import numpy as np
 import torch
 from torch import nn
 
-__all__ = ["CnnReconstructor", "LinearPath", "UNetResidual", "default_valid_mask", "low_rank_factors"]
+from engines.preprocess import input_valid_mask
+
+__all__ = ["CnnReconstructor", "LinearPath", "UNetResidual", "low_rank_factors"]
 
 
 def low_rank_factors(R: np.ndarray, rank: int, x_samples: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, float]:
@@ -209,7 +211,7 @@ class CnnReconstructor(nn.Module):
         super().__init__()
         self.input_shape = tuple(int(s) for s in input_shape)
         if valid_mask is None:
-            valid_mask = default_valid_mask(self.input_shape)
+            valid_mask = input_valid_mask(self.input_shape)
         self.n_modes = int(R.shape[0] if R is not None else n_modes)
         n_modes = self.n_modes
         factors = None
@@ -250,10 +252,3 @@ class CnnReconstructor(nn.Module):
             both = self.residual(torch.cat([x, x.new_zeros(1, *self.input_shape)]))
             res = both[:-1] - both[-1:]
         return self.linear(x) + self.residual_scale_nm * res
-
-
-def default_valid_mask(input_shape: tuple[int, int, int], border: int = 2) -> np.ndarray:
-    """Every pixel of the (4, P, P) input except the zero border, as a bool mask."""
-    m = np.zeros(input_shape, bool)
-    m[:, border:input_shape[1] - border, border:input_shape[2] - border] = True
-    return m

@@ -19,12 +19,25 @@ Importing this package imports neither streams, ZeroMQ nor fixr; the recorder an
 
 from rtc.record.check import CheckReport, compare_outputs, pair_outputs
 from rtc.record.chunks import ChunkInfo, ChunkWriter, read_chunk, record_dtype
-from rtc.record.errors import (ChunkCorruptError, ChunkError, ChunkTruncatedError, RecordError, ReplayError,
-                               SessionFormatError)
+from rtc.record.errors import (
+                               ChunkCorruptError,
+                               ChunkError,
+                               ChunkTruncatedError,
+                               RecordError,
+                               ReplayError,
+                               SessionFormatError,
+)
 from rtc.record.events import EventLog, EventTap
 from rtc.record.manifest import Manifest, StreamEntry
 from rtc.record.recorder import Recorder, RecorderConfig, StreamStatistics
-from rtc.record.replay import OutputCapture, ReplayResult, Replayer, Timing, parse_stream_map, parse_timing
+from rtc.record.replay import (
+                               OutputCapture,
+                               Replayer,
+                               ReplayResult,
+                               Timing,
+                               parse_stream_map,
+                               parse_timing,
+)
 from rtc.record.session import Session, StreamSummary
 from rtc.record.xrif import import_xrif, read_xrif
 

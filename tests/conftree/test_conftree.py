@@ -6,7 +6,15 @@ from dataclasses import dataclass, field
 
 import pytest
 
-from conftree import ConfigError, bounds, choices, from_dict, load, replace_path, to_dict
+from conftree import (
+    ConfigError,
+    bounds,
+    choices,
+    from_dict,
+    load,
+    replace_path,
+    to_dict,
+)
 
 
 @dataclass(frozen=True)

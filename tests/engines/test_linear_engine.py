@@ -5,7 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from engines import LinearEngine, MetadataError, ModelFileError, check_engine, load_engine
+from engines import (
+    LinearEngine,
+    MetadataError,
+    ModelFileError,
+    check_engine,
+    load_engine,
+)
 from tests.engines.conftest import SHAPE
 
 

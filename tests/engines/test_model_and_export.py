@@ -7,15 +7,28 @@ import onnx
 import pytest
 import torch
 
-from engines import InputShapeError, MetadataError, ModelFileError, OnnxEngine, check_engine, load_engine
-from engines.training import CnnReconstructor, default_valid_mask, export_onnx, low_rank_factors, relative_rms_loss
+from engines import (
+    InputShapeError,
+    MetadataError,
+    ModelFileError,
+    OnnxEngine,
+    check_engine,
+    load_engine,
+)
+from engines.preprocess import input_valid_mask
+from engines.training import (
+    CnnReconstructor,
+    export_onnx,
+    low_rank_factors,
+    relative_rms_loss,
+)
 from tests.engines.conftest import N_MODES, SHAPE, tiny_metadata
 
 FP16_TOL = 2e-3  # relative rms error FP16 vs FP32 (fp16 has a 4.9e-4 unit roundoff; a few layers deep)
 
 
 def tiny_model(rng, rank=None, scramble=True):
-    mask = default_valid_mask(SHAPE)
+    mask = input_valid_mask(SHAPE)
     R = rng.standard_normal((N_MODES, int(mask.sum()))).astype(np.float32)
     m = CnnReconstructor(SHAPE, R, mask, rank=rank, widths=(4, 8), head_level=1, head_channels=2)
     if scramble:  # a trained-looking residual path, so the export tests exercise the U-Net too

@@ -5,7 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from engines import InputShapeError, LowFluxError, PreprocessParams, Preprocessor, normalise_reference
+from engines import (
+    InputShapeError,
+    LowFluxError,
+    Preprocessor,
+    PreprocessParams,
+    normalise_reference,
+)
 
 
 def direct(raw, dark, mask, ref, norm, p, origins, border):

@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 import torch
 
+from engines.preprocess import input_valid_mask
 from engines.training import (
     ChunkDataset,
     CnnReconstructor,
     TrainConfig,
     completed_chunks,
-    default_valid_mask,
     finalize_dataset,
     load_checkpoint,
     train,
@@ -24,7 +24,7 @@ from tests.engines.conftest import N_MODES, SHAPE, tiny_metadata
 
 def make_dataset(root, rng, n_chunks=2, n=192):
     """A saturating 'sensor': x = sin(A y) (pyramid-like), y with rms log-uniform 1-80 nm; R = pinv(A) (small-signal)."""
-    mask = default_valid_mask(SHAPE)
+    mask = input_valid_mask(SHAPE)
     n_valid = int(mask.sum())
     A = np.random.default_rng(0).standard_normal((n_valid, N_MODES)) / 60.0
     for c in range(n_chunks):
@@ -68,7 +68,7 @@ def test_short_training_lowers_validation_loss_and_resumes(tmp_path, rng):
 
 
 def test_rtc_export_cli_writes_validated_files(tmp_path, rng, capsys):
-    from rtc.export_cli import main
+    from rtc.cli.export import main
 
     R, mask = make_dataset(tmp_path / "data", rng, n_chunks=1, n=32)
     model = CnnReconstructor(SHAPE, R, mask, widths=(4, 8), head_level=1, head_channels=2)

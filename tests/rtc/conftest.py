@@ -26,7 +26,7 @@ def uid() -> str:
 @pytest.fixture
 def kit(tmp_path: Path):
     """Synthetic linear engine (P = 8, 6 modes) and M2C (5x5 actuators)."""
-    from rtc.synthetic import make_kit
+    from rtc.bench.synthetic import make_kit
 
     return make_kit(tmp_path / "kit", p=8, n_modes=6, n_act=5, seed=0)
 
@@ -42,7 +42,7 @@ def ipc_dir():
 @pytest.fixture
 def loop_config(tmp_path: Path, kit, uid: str, shm: Path, ipc_dir: str):
     """A factory writing a loop TOML for ``kit`` with unique stream names; returns (path, names)."""
-    from rtc.synthetic import write_config
+    from rtc.bench.synthetic import write_config
 
     def make(**sections):
         names = {"cam": f"{uid}cam", "loop": f"{uid}aol", "dm": f"{uid}dm"}

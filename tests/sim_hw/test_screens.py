@@ -5,7 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sim_hw import Atmosphere, power_law_opd, von_karman_screen, von_karman_structure_function
+from sim_hw import (
+    Atmosphere,
+    power_law_opd,
+    von_karman_screen,
+    von_karman_structure_function,
+)
 from sim_hw.config import AtmosphereConfig
 
 R0, L0, PIX = 0.16, 25.0, 0.1

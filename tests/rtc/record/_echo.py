@@ -1,7 +1,7 @@
 """A deterministic stand-in for the daemon, run as its own process by the lockstep tests.
 
 It reads the input stream and, per frame, updates a leaky integrator of per-channel sums and writes it to the
-output stream, stamped with the input's atime and trigger (as ``rtc.loop`` does). Its output depends on every
+output stream, stamped with the input's atime and trigger (as ``rtc.daemon.loop`` does). Its output depends on every
 frame in order, so only a lockstep replay can reproduce a lockstep recording exactly.
 
 usage: python _echo.py INPUT OUTPUT GAIN

@@ -6,6 +6,7 @@ Imported only by tests that have already skipped when ``fixr`` is absent.
 from __future__ import annotations
 
 import ctypes
+
 import numpy as np
 from fixr import _xrif as x
 

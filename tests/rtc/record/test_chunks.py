@@ -147,7 +147,7 @@ def test_record_dtype_keeps_data_aligned_and_writer_refuses_other_dtypes(tmp_pat
 def test_xrif_import_without_fixr_says_how_to_install(tmp_path, monkeypatch, capsys):
     import sys
 
-    from rtc.record import cli
+    from rtc.cli import record as cli
 
     monkeypatch.setitem(sys.modules, "fixr", None)  # import fixr -> ImportError, installed or not
     (tmp_path / "camwfs_20240101.xrif").write_bytes(b"x")

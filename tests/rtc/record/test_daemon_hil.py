@@ -7,9 +7,9 @@ import time
 
 import numpy as np
 
-from rtc.record import replay_cli
-from rtc.record.session import Session
+from rtc.cli import replay as replay_cli
 from rtc.record.recorder import Recorder, RecorderConfig
+from rtc.record.session import Session
 from streams import Stream
 
 from .test_replay import _seen

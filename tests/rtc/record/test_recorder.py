@@ -9,7 +9,7 @@ import time
 import numpy as np
 import pytest
 
-from rtc.record import cli
+from rtc.cli import record as cli
 from rtc.record.recorder import Recorder, RecorderConfig
 from rtc.record.session import Session
 from streams import Stream

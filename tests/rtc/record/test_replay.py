@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 
-from rtc.record import replay_cli
+from rtc.cli import replay as replay_cli
 from rtc.record.check import compare_outputs
 from rtc.record.errors import ReplayError
 from rtc.record.recorder import Recorder, RecorderConfig

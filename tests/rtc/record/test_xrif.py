@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rtc.record import cli
+from rtc.cli import record as cli
 from rtc.record.session import Session
 
 pytest.importorskip("fixr")

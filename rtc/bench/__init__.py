@@ -1,0 +1,9 @@
+"""Every benchmark of ``rtc bench NAME``: each prints a table and, with ``--json PATH``, writes one object per case.
+
+- :mod:`~rtc.bench.streams` post -> wake of our streams vs a posix_ipc baseline;
+  :mod:`~rtc.bench.sim` simulator frames vs hcipy; :mod:`~rtc.bench.engine` reconstructor latency vs dense MVM;
+  :mod:`~rtc.bench.loop` the daemon end to end; :mod:`~rtc.bench.stalls` the machine's own stalls;
+  :mod:`~rtc.bench.record` recorder throughput;
+- :mod:`~rtc.bench.machine` the machine/versions block every benchmark prints and stores;
+  :mod:`~rtc.bench.synthetic` a loop kit of the right shapes without a trained model.
+"""

@@ -1,0 +1,7 @@
+"""``python -m rtc.cli``: the same entry point as the ``rtc`` script."""
+
+import sys
+
+from rtc.cli import main
+
+sys.exit(main())

@@ -1,0 +1,29 @@
+"""``rtc bench NAME``: dispatch to the benchmark living beside the code it measures."""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+BENCHES: dict[str, tuple[str, str]] = {
+    "streams": ("rtc.bench.streams", "post->wake latency of our ISIO streams vs a posix_ipc baseline"),
+    "sim": ("rtc.bench.sim", "simulator frames/s (unmodulated, modulated, atmosphere, DM) vs hcipy"),
+    "engine": ("rtc.bench.engine", "reconstructor latency per engine x precision x provider vs dense MVM"),
+    "loop": ("rtc.bench.loop", "end-to-end WFS frame -> DM command latency of the daemon"),
+    "stalls": ("rtc.bench.stalls", "how often a spinning thread loses its CPU, how late a sleeper wakes"),
+    "record": ("rtc.bench.record", "recorder throughput and drops at 4x64x64 float32, 2 kHz"),
+}
+
+
+def main(argv: list[str]) -> int:
+    if not argv or argv[0] in ("-h", "--help"):
+        width = max(map(len, BENCHES))
+        print("usage: rtc bench NAME [--json PATH] [options]\n\nbenchmarks:")
+        for name, (_, text) in BENCHES.items():
+            print(f"  {name:<{width}}  {text}")
+        return 0 if argv else 2
+    if argv[0] not in BENCHES:
+        print(f"rtc bench: unknown benchmark {argv[0]!r} (choose from {', '.join(BENCHES)})", file=sys.stderr)
+        return 2
+    module = importlib.import_module(BENCHES[argv[0]][0])
+    return int(module.main(argv[1:]) or 0)

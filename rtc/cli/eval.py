@@ -1,0 +1,133 @@
+"""``rtc eval dynamic-range``: open-loop relative error vs input rms for CNN and linear reconstructors.
+
+Where it sits: CLI over :mod:`rtc.offline.evaluate`. Cases: unmodulated pyramid + CNN (``--model``), unmodulated +
+linear (``--linear-unmod``), modulated + linear (``--linear-mod``). The defaults are the shipped small-config
+models in ``engines/models/``; a missing linear file is calibrated on the fly on the simulator (seconds for the
+small config), a missing CNN is an error unless ``--no-cnn``. Writes ``dynamic_range.json`` and
+``dynamic_range.png`` into ``--out`` and prints the table of median relative errors.
+
+Example::
+
+    rtc eval dynamic-range --sim small --out /tmp/dr
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import sys
+from pathlib import Path
+
+from rtc.paths import MODELS_DIR
+
+__all__ = ["main"]
+
+log = logging.getLogger(__name__)
+
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="rtc eval", description="Open-loop evaluations of the reconstructors.",
+                                epilog="environment: RTC_LOG_LEVEL (default INFO)")
+    sub = p.add_subparsers(dest="what", required=True)
+    d = sub.add_parser("dynamic-range", help="relative reconstruction error vs input rms (PNG + JSON)",
+                       description="Relative reconstruction error (residual rms / input rms) against input rms, "
+                       "for unmodulated+CNN, unmodulated+linear and modulated+linear, per guide-star magnitude.")
+    d.add_argument("--sim", default="small", help="simulator config name or TOML path (default small)")
+    d.add_argument("--model", help="CNN .onnx (default engines/models/<sim>_cnn_fp32.onnx)")
+    d.add_argument("--linear-unmod", help="unmodulated linear .npz (default engines/models/<sim>_linear_unmod.npz)")
+    d.add_argument("--linear-mod", help="modulated linear .npz (default engines/models/<sim>_linear_mod.npz)")
+    d.add_argument("--no-cnn", action="store_true", help="evaluate the linear reconstructors only")
+    d.add_argument("--out", default="dynamic_range", help="output directory (default ./dynamic_range)")
+    d.add_argument("--rms", nargs=3, type=float, metavar=("MIN", "MAX", "N"), default=(5.0, 600.0, 12),
+                   help="input rms range, nm, and number of log-spaced values (default 5 600 12)")
+    d.add_argument("--magnitudes", type=float, nargs="*", default=[5.0, 8.0, 11.0],
+                   help="noisy guide-star magnitudes (default 5 8 11); noiseless is always included")
+    d.add_argument("--draws", type=int, default=12, help="wavefronts per rms value (default 12)")
+    d.add_argument("--psd-index", type=float, default=-2.0, help="PSD power-law index (default -2)")
+    d.add_argument("--seed", type=int, default=1234)
+    d.add_argument("--no-plot", action="store_true", help="JSON only (no matplotlib)")
+    d.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def _linear_case(path: str | None, default_name: str, bench, sim: str, modulated: bool, quiet: bool):
+    from engines import load_engine
+    from rtc.offline.calibrate import SimBackend, calibrate, save_calibration
+    from rtc.offline.sensing import basis_id_of
+
+    target = Path(path) if path else MODELS_DIR / default_name
+    if not target.exists():
+        if path:  # named explicitly: do not silently replace it
+            raise FileNotFoundError(f"{target}: no such linear reconstructor")
+        import tempfile
+
+        target = Path(tempfile.mkdtemp(prefix="rtc-eval-")) / default_name
+        log.info("no %s shipped: calibrating the %s pyramid on the simulator", default_name,
+                 "modulated" if modulated else "unmodulated")
+        res = calibrate(SimBackend(bench, modulated), progress=not quiet, extra={"sim": sim})
+        save_calibration(target, res, basis_id=basis_id_of(bench, sim))
+    return load_engine(target), str(target)
+
+
+def _dynamic_range(args: argparse.Namespace) -> int:
+    from conftree import ConfigError
+    from engines import EngineError, load_engine
+    from rtc.errors import RtcError
+    from rtc.offline.datagen import sim_bench
+    from rtc.offline.evaluate import (
+        DynamicRangeConfig,
+        EvalCase,
+        dynamic_range,
+        plot_dynamic_range,
+        summary_table,
+    )
+
+    sim_name = Path(args.sim).stem
+    try:
+        cfg = DynamicRangeConfig(rms_min_nm=args.rms[0], rms_max_nm=args.rms[1], n_rms=int(args.rms[2]),
+                                 magnitudes=tuple(args.magnitudes), n_draws=args.draws, psd_index=args.psd_index,
+                                 seed=args.seed)
+        bench = sim_bench(args.sim, None, 0)
+        cases = []
+        if not args.no_cnn:
+            model = Path(args.model) if args.model else MODELS_DIR / f"{sim_name}_cnn_fp32.onnx"
+            cases.append(EvalCase("unmod+cnn", load_engine(model, provider="cpu", spin=False), False, str(model)))
+        eng, src = _linear_case(args.linear_unmod, f"{sim_name}_linear_unmod.npz", bench, args.sim, False, args.quiet)
+        cases.append(EvalCase("unmod+linear", eng, False, src))
+        eng, src = _linear_case(args.linear_mod, f"{sim_name}_linear_mod.npz", bench, args.sim, True, args.quiet)
+        cases.append(EvalCase("mod+linear", eng, True, src))
+        result = dynamic_range(bench, cases, cfg, progress=not args.quiet)
+    except (ConfigError, EngineError, RtcError, FileNotFoundError, ValueError) as exc:
+        print(f"rtc eval dynamic-range: {exc}", file=sys.stderr)
+        return 1
+    result["sim"] = args.sim
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "dynamic_range.json").write_text(json.dumps(result, indent=1))
+    if not args.no_plot:
+        plot_dynamic_range(result, out / "dynamic_range.png")
+    for mag in result["magnitudes"]:
+        print(summary_table(result, mag) + "\n")
+    print(f"wrote {out / 'dynamic_range.json'}" + ("" if args.no_plot else f" and {out / 'dynamic_range.png'}"))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        args = _build_parser().parse_args(argv)
+    except SystemExit as exc:  # argparse: --help -> 0, usage error -> 2
+        return int(exc.code or 0)
+    if args.what == "dynamic-range":
+        if args.draws < 1 or args.rms[2] < 2 or not 0 < args.rms[0] < args.rms[1] or math.isnan(args.psd_index):
+            print("rtc eval dynamic-range: need --draws >= 1 and --rms MIN MAX N with 0 < MIN < MAX, N >= 2",
+                  file=sys.stderr)
+            return 2
+        return _dynamic_range(args)
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,110 @@
+"""``rtc run CONFIG.toml``: the control daemon of one loop, as a long-running process (or systemd service).
+
+Chain: config (:mod:`rtc.daemon.config`) -> :class:`~rtc.daemon.loop.RtcLoop` (engine, streams) -> control/telemetry thread
+(:mod:`rtc.daemon.server`) -> real-time settings (:mod:`rtc.daemon.rtsettings`) -> READY=1 (:mod:`rtc.daemon.sdnotify`) -> the loop
+in the main thread until SIGTERM/SIGINT -> DM to flat (or hold), streams closed consistent, exit 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+
+from conftree import ConfigError, parse_overrides
+
+__all__ = ["main"]
+
+log = logging.getLogger(__name__)
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="rtc run", description="Run the control daemon of one AO loop (one process per loop).",
+        epilog="environment: MILK_SHM_DIR (stream directory), RTC_LOG_LEVEL (DEBUG, INFO, WARNING), "
+               "NOTIFY_SOCKET / WATCHDOG_USEC (set by systemd). Examples: rtc/configs/small_cnn.toml, "
+               "rtc/configs/small_linear.toml. Stop with SIGTERM (systemctl stop) or Ctrl-C.")
+    p.add_argument("config", help="loop configuration (TOML)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config value, e.g. --set controller.gain=0.4 (TOML value syntax)")
+    p.add_argument("--endpoint", help="control REP endpoint (overrides control.endpoint)")
+    p.add_argument("--telemetry", help="telemetry PUB endpoint (overrides control.telemetry_endpoint)")
+    p.add_argument("--loop-on", action="store_true", help="close the loop at start")
+    p.add_argument("--frames", type=int, default=None, help="stop after N frames (tests, benchmarks)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _build_parser().parse_args(argv)
+    from engines import EngineError
+    from rtc.daemon.config import load_loop_config
+    from rtc.daemon.loop import RtcLoop
+    from rtc.daemon.rtsettings import apply_realtime, gc_on
+    from rtc.daemon.sdnotify import Notifier
+    from rtc.daemon.server import ControlServer
+    from rtc.errors import RtcError
+    from streams import StreamError
+
+    try:
+        overrides = parse_overrides(args.overrides)
+        ctl = overrides.setdefault("control", {})
+        if args.endpoint:
+            ctl["endpoint"] = args.endpoint
+        if args.telemetry is not None:
+            ctl["telemetry_endpoint"] = args.telemetry
+        if args.loop_on:
+            overrides.setdefault("controller", {})["loop_on_at_start"] = True
+        cfg = load_loop_config(args.config, overrides)
+    except ConfigError as exc:
+        print(f"rtc run: {exc}", file=sys.stderr)
+        return 1
+    notifier = Notifier()
+    server = None
+    loop = None
+    try:
+        loop = RtcLoop(cfg)
+        loop.open_streams()
+        server = ControlServer(loop, cfg.control.endpoint, cfg.control.telemetry_endpoint,
+                               cfg.realtime.control_cpus)
+        server.start()
+    except (RtcError, EngineError, StreamError, OSError) as exc:
+        print(f"rtc run: {exc}", file=sys.stderr)
+        if loop is not None:
+            loop.shutdown()
+        return 1
+
+    def _stop(signum: int, _frame: object) -> None:
+        log.info("signal %s: stopping at the next frame boundary", signal.Signals(signum).name)
+        loop.stop_requested = True
+
+    signal.signal(signal.SIGTERM, _stop)
+    signal.signal(signal.SIGINT, _stop)
+    rt = apply_realtime(cfg.realtime)
+    log.info("loop %s: engine %s (%s, %d modes), input %s (%s), DM %s %dx%d, control %s, telemetry %s, rt %s",
+             cfg.name, loop.engine_label, getattr(loop.engine, "provider", "?"), loop.n_modes, cfg.input.stream,
+             cfg.input.kind, cfg.dm.prefix, loop.n_act, loop.n_act, cfg.control.endpoint,
+             cfg.control.telemetry_endpoint or "off", rt)
+    notifier.ready(f"loop {cfg.name} running")
+    code = 0
+    try:
+        loop.run(max_frames=args.frames, on_boundary=notifier.watchdog)
+    except (StreamError, OSError) as exc:
+        log.error("loop %s ended on an error: %s", cfg.name, exc)
+        code = 1
+    finally:
+        if cfg.realtime.gc_freeze:
+            gc_on()
+        notifier.stopping()
+        server.stop()
+        loop.shutdown()
+        notifier.close()
+        log.info("loop %s stopped after %d frames", cfg.name, loop.timer.frames)
+    return code
+
+
+if __name__ == "__main__":
+    from rtc.cli import setup_logging
+
+    setup_logging()
+    sys.exit(main())

@@ -1,0 +1,218 @@
+"""The daemon's control commands: what each ``{"cmd": ...}`` message does, run in the control thread.
+
+Chain: :class:`rtc.daemon.server.ControlServer` decodes a message -> :meth:`Commands.dispatch` validates it
+(:mod:`rtc.daemon.params`), logs the change, and queues a closure that the loop runs at its next frame boundary
+(:meth:`rtc.daemon.loop.RtcLoop.submit`). Slow work (engine swap, preprocessor rebuild) happens here, never in the loop.
+
+Commands: ``ping``, ``status``, ``stats``, ``params``, ``get NAME``, ``set NAME VALUE``, ``loop on|off``,
+``zero``, ``step N``, ``reset_counters``, ``swap PATH``, ``trips``.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+
+from rtc.daemon.loop import build_preprocessor
+from rtc.daemon.swap import prepare_swap
+from rtc.errors import ParamError, ProtocolError
+
+__all__ = ["Commands"]
+
+log = logging.getLogger(__name__)
+
+_CONTROLLER = ("gain", "leak", "mult", "limit", "gain_factors", "leak_factors", "mult_factors", "limit_factors",
+               "zeropoint")
+_PREPROCESS = ("dark", "reference", "image_norm", "flux_min")
+
+
+def _summary(v: object) -> str:
+    if isinstance(v, np.ndarray):
+        return f"array{v.shape} min {v.min():.4g} max {v.max():.4g}" if v.size else "array()"
+    return repr(v)
+
+
+class Commands:
+    """Command handlers bound to one :class:`~rtc.daemon.loop.RtcLoop`."""
+
+    def __init__(self, loop) -> None:
+        self.loop = loop
+        self.changes = 0
+
+    @property
+    def _wait_s(self) -> float:
+        # a boundary comes at least once per trigger timeout, frames or not
+        return self.loop.cfg.input.trigger_timeout_s + 1.0
+
+    def dispatch(self, msg: dict) -> dict:
+        """Run one command; returns the reply map. Raises RtcError/ValueError subclasses for error replies."""
+        cmd = msg["cmd"]
+        handler = getattr(self, f"cmd_{cmd}", None)
+        if handler is None:
+            known = ", ".join(sorted(n[4:] for n in dir(self) if n.startswith("cmd_")))
+            raise ProtocolError(f"unknown command {cmd!r} (known: {known})")
+        return handler(msg)
+
+    # ------------------------------------------------------------------ read-only
+    def cmd_ping(self, msg: dict) -> dict:
+        return {"pong": time.time()}
+
+    def cmd_status(self, msg: dict) -> dict:
+        lp = self.loop
+        st = lp.timer.statistics(("total",))
+        ctl = lp.controller
+        return {
+            "name": lp.cfg.name, "state": lp.state, "loop": ctl.closed, "steps_left": ctl.steps_left,
+            "engine": lp.engine_label, "provider": getattr(lp.engine, "provider", "?"),
+            "n_modes": lp.n_modes, "n_act": lp.n_act, "input": lp.cfg.input.stream, "input_kind": lp.cfg.input.kind,
+            "frames": st.frames, "missed_frames": st.missed_frames, "timeouts": st.timeouts,
+            "overruns": st.overruns, "errors": lp.errors, "rate_hz": st.rate_hz,
+            "latency_us": st.stages["total"].as_dict(), "last_trip": lp.last_trip,
+            "trips": lp.safety.trip_count, "safety": lp.safety.enabled,
+            "limit_hits_total": int(ctl.limit_hits.sum()), "changes": self.changes,
+        }
+
+    def cmd_stats(self, msg: dict) -> dict:
+        return {"stats": self.loop.timer.statistics().as_dict()}
+
+    def cmd_params(self, msg: dict) -> dict:
+        return {"params": self.loop.params.describe()}
+
+    def cmd_trips(self, msg: dict) -> dict:
+        return {"trips": [t._asdict() for t in self.loop.safety.trips]}
+
+    def cmd_get(self, msg: dict) -> dict:
+        name = msg.get("name")
+        if not isinstance(name, str) or name not in self.loop.params:
+            self.loop.params.validate(name, None)  # raises the 'unknown parameter' error
+        return {"name": name, "value": self._value(name)}
+
+    def _value(self, name: str) -> object:
+        lp = self.loop
+        ctl = lp.controller
+        if name == "loop":
+            return ctl.closed
+        if name in _CONTROLLER:
+            v = getattr(ctl, name)
+            return v.copy() if isinstance(v, np.ndarray) else v
+        if name == "safety":
+            return lp.safety.enabled
+        if name == "flux_min":
+            return lp.safety.flux_min
+        if name == "max_modes_at_limit":
+            return lp.safety.max_modes_at_limit
+        if name == "telemetry_hz":
+            return lp.telemetry_hz
+        prm = lp.pre.params
+        v = getattr(prm, name)
+        return np.zeros(prm.frame_shape, np.float32) if v is None else v
+
+    # ------------------------------------------------------------------ changes
+    def cmd_set(self, msg: dict) -> dict:
+        lp = self.loop
+        name = msg.get("name")
+        if "value" not in msg:
+            raise ParamError(f"set {name}: no 'value' in the request")
+        value = lp.params.validate(name, msg["value"])
+        old = self._value(name)
+        fn = self._setter(name, value)
+        applied = lp.submit(fn, wait=self._wait_s)
+        self.changes += 1
+        log.info("set %s = %s (was %s)%s", name, _summary(value), _summary(old),
+                 "" if applied else " [queued: no frame boundary yet]")
+        lp.emit("param", name=name, old=old, new=value, applied=applied)
+        return {"name": name, "applied": applied}
+
+    def _setter(self, name: str, value):
+        lp = self.loop
+        if name == "loop":
+            return lp.controller.loop_on if value else lp.controller.loop_off
+        if name in _CONTROLLER:
+            return lambda: lp.controller.set(name, value)
+        if name == "safety":
+            return lambda: setattr(lp.safety, "enabled", value)
+        if name == "max_modes_at_limit":
+            return lambda: setattr(lp.safety, "max_modes_at_limit", value)
+        if name == "telemetry_hz":
+            return lambda: setattr(lp, "telemetry_hz", value)
+        if name in _PREPROCESS:
+            overrides = dict(lp.overrides)
+            overrides[name] = value
+            pre = build_preprocessor(lp.cfg, lp.engine, overrides) if lp.raw_mode else None
+
+            def apply() -> None:
+                lp.overrides = overrides
+                if pre is not None:
+                    lp.pre = pre
+                if name == "flux_min":
+                    lp.safety.flux_min = value
+            return apply
+        raise ParamError(f"{name}: not settable")
+
+    def cmd_loop(self, msg: dict) -> dict:
+        state = msg.get("state")
+        if state not in ("on", "off", True, False):
+            raise ParamError(f"loop: state must be 'on' or 'off', got {state!r}")
+        return self.cmd_set({"name": "loop", "value": state in ("on", True)})
+
+    def cmd_zero(self, msg: dict) -> dict:
+        lp = self.loop
+
+        def apply() -> None:
+            lp.controller.zero()
+            lp.dm.zero_loop()
+        applied = lp.submit(apply, wait=self._wait_s)
+        self.changes += 1
+        log.info("zero: modal command and loop channel set to 0")
+        lp.emit("event", kind="zero", applied=applied)
+        return {"applied": applied}
+
+    def cmd_step(self, msg: dict) -> dict:
+        n = msg.get("n")
+        if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= 10_000_000:
+            raise ParamError(f"step: n must be an integer in [1, 10000000], got {n!r}")
+        applied = self.loop.submit(lambda: self.loop.controller.step(n), wait=self._wait_s)
+        self.changes += 1
+        log.info("step: loop closed for %d frames", n)
+        self.loop.emit("event", kind="step", n=n, applied=applied)
+        return {"n": n, "applied": applied}
+
+    def cmd_reset_counters(self, msg: dict) -> dict:
+        applied = self.loop.submit(self.loop.controller.reset_counters, wait=self._wait_s)
+        log.info("limit-hit counters reset")
+        self.loop.emit("event", kind="reset_counters", applied=applied)
+        return {"applied": applied}
+
+    def cmd_swap(self, msg: dict) -> dict:
+        path = msg.get("path")
+        if not isinstance(path, str) or not path:
+            raise ParamError("swap: 'path' (model file) is required")
+        lp = self.loop
+        engine, pre, report = prepare_swap(lp, path, reference=msg.get("reference"), atol=msg.get("atol"),
+                                           warmup=msg.get("warmup"))
+        old = lp.engine_label
+        lp.hand_over(engine, pre, path)
+        t0 = time.monotonic()
+        while lp.engine is not engine and time.monotonic() - t0 < self._wait_s:
+            time.sleep(0.001)
+        switched = lp.engine is engine
+        self.changes += 1
+        log.info("swap: %s -> %s (%s)", old, path, "switched" if switched else "pending a frame boundary")
+        lp.emit("event", kind="swap_request", old=old, new=path, switched=switched)
+        return {"switched": switched, **report}
+
+    # ------------------------------------------------------------------ telemetry
+    def telemetry(self) -> dict:
+        """The snapshot published on the PUB socket."""
+        lp = self.loop
+        st = lp.timer.statistics(("total", "inference"), last=1000)
+        return {
+            "t": time.time(), "name": lp.cfg.name, "state": lp.state, "loop": lp.controller.closed,
+            "frames": st.frames, "missed_frames": st.missed_frames, "rate_hz": st.rate_hz,
+            "latency_us": st.stages["total"].as_dict(), "inference_us": st.stages["inference"].as_dict(),
+            "last_cnt0": lp.last_cnt0, "trips": lp.safety.trip_count, "last_trip": lp.last_trip,
+            "modeval": lp.modeval.copy(), "modecmd": lp.controller.cmd.copy(),
+            "limit_hits": lp.controller.limit_hits.copy(),
+        }

@@ -1,0 +1,172 @@
+"""Configuration tree of one control loop (``rtc run CONFIG.toml``), validated before anything runs.
+
+Chain: TOML file -> :func:`load_loop_config` (conftree: unknown keys, types and bounds raise
+``ConfigError`` naming the dotted key) -> :class:`LoopConfig` -> :class:`rtc.daemon.loop.RtcLoop`.
+Relative file paths in the config are resolved against the config file's folder, then the working directory.
+Examples: ``rtc/configs/small_cnn.toml``, ``rtc/configs/small_linear.toml``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import conftree
+from conftree import bounds, choices
+
+__all__ = ["InputConfig", "EngineConfig", "PreprocessConfig", "ControllerConfig", "DmConfig", "OutputsConfig",
+           "SafetyConfig", "ControlConfig", "RealtimeConfig", "LoopConfig", "load_loop_config", "resolve_path"]
+
+
+@dataclass(frozen=True)
+class InputConfig:
+    """The WFS stream the loop waits on."""
+
+    stream: str = "camwfs"
+    kind: str = field(default="raw", metadata=choices("raw", "preprocessed"))  # raw (2P,2P) or (4,P,P) input
+    trigger_timeout_s: float = field(default=0.5, metadata=bounds(0.001, 60.0))
+    open_timeout_s: float = field(default=30.0, metadata=bounds(0.0, 3600.0))  # wait for the stream to appear
+    # 0: wake on the semaphore only. >0: sleep until this long before the next frame is due (from the
+    # measured period), then poll cnt0: the wake drops from the kernel's ~30-50 µs to ~10 µs for a share of a
+    # core. >= the frame period: never sleep (poll all the time; one CPU at 100 %: not with SCHED_FIFO, which
+    # the kernel throttles for 50 ms every second when a real-time task takes over 95 % of a CPU).
+    spin_us: float = field(default=0.0, metadata=bounds(0.0, 100000.0))
+
+
+@dataclass(frozen=True)
+class EngineConfig:
+    """The reconstructor (``engines.load_engine``)."""
+
+    path: str = ""
+    provider: str = "auto"
+    precision: str = "auto"
+    threads: int = field(default=1, metadata=bounds(0, 256))  # ONNX Runtime intra-op threads; 0: its default
+    warmup_runs: int = field(default=20, metadata=bounds(0, 10000))
+    swap_atol: float = field(default=1e-2, metadata=bounds(0.0, 1e6))  # nm, reference-output check on swap
+
+
+@dataclass(frozen=True)
+class PreprocessConfig:
+    """Overrides of the engine metadata's preprocessing constants ('' or unset: from the metadata)."""
+
+    reference: str = ""  # .npy of the flux-normalised reference frame, raw frame shape
+    dark: str = ""  # .npy dark frame, raw frame shape
+    image_norm: float | None = field(default=None, metadata=bounds(0.0, 1e12, lo_open=True))
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Modal filter start values (CACAO mfilt semantics; see rtc/controller.py)."""
+
+    gain: float = field(default=0.3, metadata=bounds(0.0, 1.5))
+    leak: float = field(default=0.0, metadata=bounds(0.0, 1.0))
+    mult: float = field(default=1.0, metadata=bounds(0.0, 2.0))
+    limit_nm: float = field(default=1000.0, metadata=bounds(0.0, 1e6))
+    factors: str = ""  # optional .npz with gain_factors, leak_factors, mult_factors, limit_factors, zeropoint
+    loop_on_at_start: bool = False
+
+
+@dataclass(frozen=True)
+class DmConfig:
+    """DM channels: modes -> loop channel via M2C, channels summed into the combined stream."""
+
+    m2c: str = ""  # .npy (n_act*n_act, n_modes) or .npz with 'm2c'; µm surface per nm of mode
+    prefix: str = "dm00disp"  # channels <prefix>00.. and the combined <prefix>
+    loop_channel: int = field(default=1, metadata=bounds(0, 11))
+    n_channels: int = field(default=3, metadata=bounds(1, 12))  # 00 flat, 01 loop, 02 offsets
+    on_exit: str = field(default="flat", metadata=choices("flat", "hold"))  # loop channel at SIGTERM
+    stroke_um: float = field(default=0.0, metadata=bounds(0.0, 100.0))  # saturation level, 0: no check
+
+
+@dataclass(frozen=True)
+class OutputsConfig:
+    """Daemon output streams (names get the loop prefix)."""
+
+    modeval: str = "modeval"
+    modecmd: str = "modecmd"
+    wfsim: str = "wfsim"
+    wfsim_decimation: int = field(default=0, metadata=bounds(0, 100000))  # 0: no wfsim stream
+    timing: str = "timing"  # per-frame stage times (µs, rtc.daemon.timing.STAGES order) for the recorder; '' disables
+    # semaphores (= concurrent readers) of every stream the daemon creates: each one costs ~1 µs per post
+    nb_sem: int = field(default=4, metadata=bounds(1, 10))
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """Interlocks that open the loop (and log why)."""
+
+    enabled: bool = True
+    flux_min: float = field(default=0.0, metadata=bounds(0.0, 1e12))  # raw ADU per frame; 0 disables
+    max_modes_at_limit: int = field(default=-1, metadata=bounds(-1, 100000))  # -1: half the modes
+    max_saturated: int = field(default=0, metadata=bounds(0, 1000000))  # actuators at stroke tolerated
+    overrun_us: float = field(default=0.0, metadata=bounds(0.0, 1e7))  # busy time budget; 0: no check
+    overrun_frames: int = field(default=100, metadata=bounds(1, 10000000))  # consecutive overruns to trip
+    trip_on_timeout: bool = True  # no frame within the trigger timeout while closed
+    on_trip: str = field(default="zero", metadata=choices("zero", "hold"))  # loop channel after a trip
+    fallback_engine: str = ""  # linear .npz to switch to when the engine outputs NaN/Inf
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    """ZeroMQ control (REP, msgpack) and telemetry (PUB)."""
+
+    endpoint: str = "tcp://127.0.0.1:5560"
+    telemetry_endpoint: str = "tcp://127.0.0.1:5561"  # '' disables
+    telemetry_hz: float = field(default=10.0, metadata=bounds(0.1, 1000.0))
+    stats_ring: int = field(default=16384, metadata=bounds(16, 10000000))
+
+
+@dataclass(frozen=True)
+class RealtimeConfig:
+    """Real-time settings, applied where permitted (logged and skipped otherwise)."""
+
+    sched_fifo_priority: int = field(default=0, metadata=bounds(0, 99))  # 0: leave the scheduler alone
+    cpus: list[int] = field(default_factory=list)  # loop thread affinity; empty: unchanged
+    control_cpus: list[int] = field(default_factory=list)  # control/telemetry thread affinity
+    mlockall: bool = False
+    gc_freeze: bool = True  # gc.freeze() + gc.disable() while the loop runs
+    # timed waits of the loop thread (spin_us's block before polling) fire this close to their deadline; the
+    # kernel's default for normal threads is 50 µs late. 0: leave it.
+    timer_slack_ns: int = field(default=1, metadata=bounds(0, 10_000_000))
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """One loop's whole configuration."""
+
+    name: str = "aol0"  # prefix of the daemon's streams (aol0_modeval, ...)
+    input: InputConfig = field(default_factory=InputConfig)
+    engine: EngineConfig = field(default_factory=EngineConfig)
+    preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+    dm: DmConfig = field(default_factory=DmConfig)
+    outputs: OutputsConfig = field(default_factory=OutputsConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    control: ControlConfig = field(default_factory=ControlConfig)
+    realtime: RealtimeConfig = field(default_factory=RealtimeConfig)
+    base_dir: str = ""  # folder relative paths resolve against (set by load_loop_config)
+
+    def __post_init__(self) -> None:
+        if not self.name.replace("_", "").isalnum():
+            raise conftree.ConfigError(f"name: must be letters, digits and '_', got {self.name!r}")
+        if self.dm.loop_channel >= self.dm.n_channels:
+            raise conftree.ConfigError(f"dm.loop_channel: {self.dm.loop_channel} must be < dm.n_channels "
+                                       f"({self.dm.n_channels})")
+
+
+def load_loop_config(path: str | Path, overrides: dict | None = None) -> LoopConfig:
+    """Load and validate a loop config; relative paths will resolve against the file's folder."""
+    path = Path(path)
+    extra = dict(overrides or {})
+    extra.setdefault("base_dir", str(path.resolve().parent))
+    return conftree.load(LoopConfig, path, extra)
+
+
+def resolve_path(cfg: LoopConfig, p: str) -> Path:
+    """A config path: absolute as is; relative to the config's folder if it exists there, else to the CWD."""
+    q = Path(p).expanduser()
+    if q.is_absolute():
+        return q
+    if cfg.base_dir and (Path(cfg.base_dir) / q).exists():
+        return Path(cfg.base_dir) / q
+    return q

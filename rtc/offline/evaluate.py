@@ -1,0 +1,208 @@
+"""Open-loop dynamic-range evaluation: relative reconstruction error against input rms, per engine and magnitude.
+
+Where it sits: behind ``rtc eval dynamic-range`` (:mod:`rtc.cli.eval`). For each input rms (log spaced, nm) it
+draws power-law wavefronts in the controlled modal space (:mod:`rtc.offline.screens`), senses them with the
+simulator's unmodulated or modulated pyramid at a few guide-star magnitudes (NaN = noiseless), preprocesses them
+with the constants inside each engine's metadata (as the daemon does) and reconstructs. The metric is
+``||a_hat - a|| / ||a||``: the residual-to-input wavefront rms, since the modes are orthonormal.
+
+The same wavefronts and the same noise seeds are used for every case, so cases differ only by sensor and engine.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from conftree import bounds
+from rtc.offline.errors import DatagenError
+from rtc.offline.progress import Progress
+from rtc.offline.screens import power_law_coefficients
+
+__all__ = ["DynamicRangeConfig", "EvalCase", "dynamic_range", "plot_dynamic_range", "summary_table"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class DynamicRangeConfig:
+    """What ``rtc eval dynamic-range`` measures."""
+
+    rms_min_nm: float = field(default=5.0, metadata=bounds(0.0, lo_open=True))
+    rms_max_nm: float = field(default=600.0, metadata=bounds(0.0, lo_open=True))
+    n_rms: int = field(default=12, metadata=bounds(2, 200))
+    """Number of log-spaced input rms values."""
+    magnitudes: tuple[float, ...] = (5.0, 8.0, 11.0)
+    """Guide-star magnitudes with camera noise."""
+    noiseless: bool = True
+    """Also evaluate without noise (reported as magnitude None)."""
+    n_draws: int = field(default=12, metadata=bounds(1, 10000))
+    """Wavefronts per rms value (the same for every case and magnitude)."""
+    psd_index: float = -2.0
+    """PSD index of the test wavefronts (middle of the training range)."""
+    seed: int = field(default=1234, metadata=bounds(0))
+    """Draws use SeedSequence([seed, i_rms, j]); noise adds the magnitude index."""
+
+    def rms_values(self) -> np.ndarray:
+        """The log-spaced input rms values, nm."""
+        return np.geomspace(self.rms_min_nm, self.rms_max_nm, self.n_rms)
+
+
+@dataclass
+class EvalCase:
+    """One sensor + engine pair to evaluate."""
+
+    name: str
+    """e.g. ``unmod+cnn``."""
+    engine: Any
+    """An ``engines.Engine``."""
+    modulated: bool
+    """Which pyramid feeds it."""
+    source: str = ""
+    """Where the engine came from (file path)."""
+
+
+def _engine_batch(engine: Any, x: np.ndarray) -> np.ndarray:
+    run_batch = getattr(engine, "run_batch", None)
+    if run_batch is not None:
+        return np.asarray(run_batch(x))
+    out = np.empty((len(x), engine.n_modes), np.float32)
+    for k in range(len(x)):
+        engine.run(x[k], out=out[k])
+    return out
+
+
+def dynamic_range(
+    bench: Any, cases: list[EvalCase], cfg: DynamicRangeConfig, *, progress: bool = True
+) -> dict[str, Any]:
+    """Run the evaluation.
+
+    Parameters
+    ----------
+    bench : sim_hw.SimBench
+    cases : list of EvalCase
+    cfg : DynamicRangeConfig
+    progress : bool
+
+    Returns
+    -------
+    dict
+        ``rms_nm`` (list), ``magnitudes`` (list, None = noiseless), ``cases``: one entry per case x magnitude
+        with ``case``, ``sensor``, ``magnitude``, ``rel_error_median``, ``rel_error_mean``, ``rel_error_p90``
+        (lists over rms), plus the config.
+
+    Raises
+    ------
+    DatagenError
+        An engine's mode count or input shape does not match the bench.
+    """
+    from engines.preprocess import Preprocessor
+    from rtc.offline.datagen import SampleDrawer
+    from rtc.offline.sensing import SimSensor
+
+    sensors = {m: SimSensor(bench, m) for m in {c.modulated for c in cases}}
+    drawer = SampleDrawer(next(iter(sensors.values())))
+    n_modes = drawer.sensor.n_modes
+    for c in cases:
+        if c.engine.n_modes != n_modes or tuple(c.engine.input_shape) != drawer.sensor.input_shape:
+            raise DatagenError(f"{c.name} ({c.source}): engine {tuple(c.engine.input_shape)} -> {c.engine.n_modes} "
+                               f"does not match the bench {drawer.sensor.input_shape} -> {n_modes}")
+    pres = {}
+    for c in cases:
+        params = getattr(c.engine.metadata, "preprocess", None)
+        pres[c.name] = Preprocessor(params) if params is not None else sensors[c.modulated].preprocessor
+    rms_values = cfg.rms_values()
+    mags = ([math.nan] if cfg.noiseless else []) + [float(m) for m in cfg.magnitudes]
+    err = np.empty((len(cases), len(mags), len(rms_values), cfg.n_draws))
+    bar = Progress(len(rms_values) * len(mags) * len(sensors) * cfg.n_draws, "dynamic range", "frames",
+                   enabled=progress)
+    x = np.empty((cfg.n_draws, *drawer.sensor.input_shape), np.float32)
+    for i, rms in enumerate(rms_values):
+        a = np.stack([
+            power_law_coefficients(np.random.default_rng([cfg.seed, i, j]), drawer.freqs_cpp, np.array([rms]),
+                                   np.array([cfg.psd_index]))[0] for j in range(cfg.n_draws)
+        ]).astype(np.float32)
+        for im, mag in enumerate(mags):
+            for modulated, sensor in sensors.items():
+                raws = [sensor.raw_frame(a[j], mag, np.random.default_rng([cfg.seed, i, j, im + 1]))
+                        for j in range(cfg.n_draws)]
+                bar.update(cfg.n_draws)
+                for ic, c in enumerate(cases):
+                    if c.modulated != modulated:
+                        continue
+                    for j, raw in enumerate(raws):
+                        pres[c.name].run(raw, out=x[j])
+                    est = _engine_batch(c.engine, x)
+                    err[ic, im, i] = np.linalg.norm(est - a, axis=1) / np.linalg.norm(a, axis=1)
+    bar.close()
+    results = []
+    for ic, c in enumerate(cases):
+        for im, mag in enumerate(mags):
+            e = err[ic, im]
+            results.append({
+                "case": c.name,
+                "sensor": "modulated" if c.modulated else "unmodulated",
+                "engine": c.source,
+                "precision_executed": getattr(c.engine, "precision_executed", ""),
+                "magnitude": None if math.isnan(mag) else float(mag),
+                "rel_error_median": np.median(e, axis=1).round(5).tolist(),
+                "rel_error_mean": e.mean(axis=1).round(5).tolist(),
+                "rel_error_p90": np.percentile(e, 90, axis=1).round(5).tolist(),
+            })
+    return {
+        "metric": "||a_hat - a|| / ||a|| (residual / input wavefront rms; orthonormal modes)",
+        "rms_nm": rms_values.round(3).tolist(),
+        "magnitudes": [None if math.isnan(m) else float(m) for m in mags],
+        "psd_index": cfg.psd_index,
+        "n_draws": cfg.n_draws,
+        "seed": cfg.seed,
+        "n_modes": n_modes,
+        "cases": results,
+    }
+
+
+def summary_table(result: dict[str, Any], magnitude: float | None = None) -> str:
+    """A readable table of the median relative error: one row per rms, one column per case (one magnitude)."""
+    rows = [r for r in result["cases"] if r["magnitude"] == magnitude]
+    label = "noiseless" if magnitude is None else f"mag {magnitude:g}"
+    head = f"{'rms nm':>8} | " + " | ".join(f"{r['case']:>14}" for r in rows)
+    lines = [f"median relative error ({label})", head, "-" * len(head)]
+    for i, rms in enumerate(result["rms_nm"]):
+        lines.append(f"{rms:8.1f} | " + " | ".join(f"{r['rel_error_median'][i]:14.3f}" for r in rows))
+    return "\n".join(lines)
+
+
+def plot_dynamic_range(result: dict[str, Any], path: Any) -> None:
+    """PNG: median relative error vs input rms; line style per case, colour per magnitude (matplotlib here only)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    styles = ["-", "--", ":", "-."]
+    names = list(dict.fromkeys(r["case"] for r in result["cases"]))
+    mags = result["magnitudes"]
+    cmap = plt.get_cmap("viridis")
+    fig, ax = plt.subplots(figsize=(7.5, 5))
+    for r in result["cases"]:
+        im = mags.index(r["magnitude"])
+        colour = "black" if r["magnitude"] is None else cmap(im / max(len(mags) - 1, 1))
+        label = f"{r['case']}, {'noiseless' if r['magnitude'] is None else 'mag %g' % r['magnitude']}"
+        ax.plot(result["rms_nm"], r["rel_error_median"], styles[names.index(r["case"]) % 4], color=colour,
+                marker="o", ms=3, label=label)
+    ax.axhline(0.25, color="grey", lw=0.8)
+    ax.axhline(0.4, color="grey", lw=0.8, ls="--")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("input wavefront rms (nm)")
+    ax.set_ylabel("residual rms / input rms (median)")
+    ax.set_title(f"Open-loop dynamic range ({result['n_modes']} modes, PSD index {result['psd_index']:g})")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

@@ -1,0 +1,64 @@
+"""Dynamic-range evaluation: JSON fields, case/magnitude layout, error grows with rms for a linear reconstructor."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from engines import load_engine
+from rtc.offline.calibrate import SimBackend, calibrate, save_calibration
+from rtc.offline.evaluate import (
+    DynamicRangeConfig,
+    EvalCase,
+    dynamic_range,
+    plot_dynamic_range,
+    summary_table,
+)
+from tests.rtc.offline.fake_bench import FakeBench
+
+
+@pytest.fixture(scope="module")
+def result(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("eval")
+    bench = FakeBench()
+    cases = []
+    for modulated, name in ((False, "unmod+linear"), (True, "mod+linear")):
+        path = save_calibration(tmp / f"{name}.npz", calibrate(SimBackend(bench, modulated), progress=False),
+                                basis_id="fake-12")
+        cases.append(EvalCase(name, load_engine(path), modulated, str(path)))
+    cfg = DynamicRangeConfig(rms_min_nm=5, rms_max_nm=300, n_rms=4, magnitudes=(8.0,), n_draws=3)
+    return dynamic_range(bench, cases, cfg, progress=False)
+
+
+def test_result_has_one_entry_per_case_and_magnitude(result):
+    assert result["magnitudes"] == [None, 8.0]
+    assert len(result["rms_nm"]) == 4 and result["rms_nm"][0] == pytest.approx(5.0)
+    keys = {(r["case"], r["magnitude"]) for r in result["cases"]}
+    assert keys == {(c, m) for c in ("unmod+linear", "mod+linear") for m in (None, 8.0)}
+    for r in result["cases"]:
+        assert {"sensor", "engine", "rel_error_median", "rel_error_mean", "rel_error_p90"} <= set(r)
+        assert len(r["rel_error_median"]) == 4
+    json.dumps(result)  # JSON-serialisable
+
+
+def test_linear_unmodulated_error_grows_with_rms_and_is_small_when_small(result):
+    r = next(c for c in result["cases"] if c["case"] == "unmod+linear" and c["magnitude"] is None)
+    err = np.array(r["rel_error_median"])
+    assert err[0] < 0.05 and err[-1] > 3 * err[0]
+
+
+def test_table_and_png(result, tmp_path):
+    text = summary_table(result, None)
+    assert "unmod+linear" in text and "noiseless" in text
+    plot_dynamic_range(result, tmp_path / "dr.png")
+    assert (tmp_path / "dr.png").stat().st_size > 1000
+
+
+def test_eval_cli_help_and_usage_errors():
+    from rtc.cli.eval import main
+
+    assert main(["dynamic-range", "--help"]) == 0
+    assert main(["dynamic-range", "--draws", "0"]) == 2
+    assert main([]) == 2
