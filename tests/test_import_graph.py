@@ -30,11 +30,13 @@ ALLOWED: dict[str, set[str]] = {
     "rtc.offline": BASE | {"sim_hw", "rtc"},
     "rtc.demo": BASE | {"sim_hw", "rtc", "rtc.daemon", "rtc.record", "rtc.offline"},
     "rtc.bench": BASE | {"sim_hw", "rtc", "rtc.daemon", "rtc.record", "rtc.offline"},
-    "rtc.cli": BASE | {"sim_hw", "rtc", "rtc.daemon", "rtc.record", "rtc.offline", "rtc.demo", "rtc.bench"},
+    "rtc.view": {"streams", "rtc"},
+    "rtc.cli": BASE | {"sim_hw", "rtc", "rtc.daemon", "rtc.record", "rtc.offline", "rtc.demo", "rtc.bench",
+                       "rtc.view"},
 }
 # Never imported at module level by the units on the control computer's path.
 TRAINING_ONLY = {"torch", "onnx", "matplotlib", "hcipy"}
-CONTROL_PATH = {"streams", "engines", "rtc", "rtc.daemon", "rtc.record", "rtc.cli", "conftree"}
+CONTROL_PATH = {"streams", "engines", "rtc", "rtc.daemon", "rtc.record", "rtc.cli", "rtc.view", "conftree"}
 
 
 def _module_name(path: Path) -> str:

@@ -12,6 +12,7 @@ with ``--json PATH``, one object per case: case, size, provider, precision_execu
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
@@ -67,6 +68,39 @@ def _build_cnn(size: str, out_dir: Path, seed: int) -> dict:
             p.normal_(0.0, 0.05)
     meta = ModelMetadata(shape, n_modes, f"bench-{size}", "none", "bench", "fp32", "cnn")
     return export_onnx(model, meta, out_dir, fp16=True, int8=True)
+
+
+@contextlib.contextmanager
+def _quiet_stderr(log_path: Path):
+    """Send fd 2 (Python logging and ONNX Runtime's C++ log alike) to ``log_path`` while models are built, so
+    exporter and quantizer messages never land inside the table."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with open(log_path, "ab") as f:
+        os.dup2(f.fileno(), 2)
+        try:
+            yield
+        finally:
+            sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
+
+
+def _build_models(sizes: list[str], tmp: Path, seed: int) -> dict[str, dict]:
+    """Export the on-the-fly CNN of every size before timing; returns size -> export report (absent: skipped)."""
+    log_path = tmp / "build.log"
+    built: dict[str, dict] = {}
+    for size in sizes:
+        try:
+            with _quiet_stderr(log_path):
+                built[size] = _build_cnn(size, tmp / f"cnn_{size}", seed)
+        except ImportError as exc:
+            print(f"(no on-the-fly CNN at {size}: {exc}; install the train extra for it)", file=sys.stderr)
+    lines = log_path.read_text(errors="replace").splitlines() if log_path.exists() else []
+    if lines:
+        print(f"(model export printed {len(lines)} lines, kept out of the table; first: {lines[0][:120]})",
+              file=sys.stderr)
+    return built
 
 
 def _dense_ort(shape, n_modes: int, path: Path, rng) -> Path:
@@ -130,8 +164,6 @@ def main(argv: list[str] | None = None) -> int:
     header = header_lines(machine) + [f"settings: iters {args.iters}, ORT threads {args.threads or min(2, os.cpu_count() or 1)}, "
                            f"spin {not args.no_spin}, sequential, graph opt ALL, numpy threads "
                            f"{os.environ.get('OPENBLAS_NUM_THREADS', 'default')}"]
-    for line in header:
-        print(line)
 
     def record(case, size, provider, precision, stats, **extra):
         row = {"case": case, "size": size, "provider": provider, "precision_executed": precision, **stats, **extra}
@@ -139,10 +171,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{case:<22} {size:<7} {provider:<26} {precision:<44} {row['median_us']:>9.1f} {row['p99_us']:>9.1f} "
               f"{row['max_us']:>9.1f}", flush=True)
 
-    print(f"{'case':<22} {'size':<7} {'provider':<26} {'precision_executed':<44} {'median_us':>9} {'p99_us':>9} "
-          f"{'max_us':>9}")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
+        built = _build_models(sizes, tmp, args.seed)  # before the table: exporter messages go to a log
+        sys.stderr.flush()
+        for line in header:
+            print(line)
+        print(f"{'case':<22} {'size':<7} {'provider':<26} {'precision_executed':<44} {'median_us':>9} "
+              f"{'p99_us':>9} {'max_us':>9}", flush=True)
         for size in sizes:
             shape, n_modes, cfg = SIZES[size]
             x = rng.standard_normal(shape).astype(np.float32)
@@ -157,18 +193,22 @@ def main(argv: list[str] | None = None) -> int:
                 (n_modes, int(mask.sum()))).astype(np.float32), meta, mask))
             record("linear-engine", size, lin.provider, lin.precision_executed,
                    time_engine(lin.run, x, out, args.iters), weights=int(lin.control_matrix.size))
-            dense_path = _dense_ort(shape, n_modes, tmp / f"dense_{size}.onnx", rng)
-            for prov in providers:
+            try:
+                dense_path = _dense_ort(shape, n_modes, tmp / f"dense_{size}.onnx", rng)
+            except ImportError as exc:  # the onnx package (train extra) builds the graph; the runtime does not
+                print(f"(no dense-mvm-ort at {size}: {exc})", file=sys.stderr)
+                providers_dense = []
+            else:
+                providers_dense = providers
+            for prov in providers_dense:
                 sess = ort.InferenceSession(str(dense_path), _dense_opts(args),
                                             providers=list(dict.fromkeys([prov, "CPUExecutionProvider"])))
                 feed = {"wfs": x[None]}
                 record("dense-mvm-ort", size, sess.get_providers()[0], "fp32",
                        time_engine(lambda a, o, s=sess, f=feed: s.run(None, f), x, out, args.iters))
-            try:
-                rep = _build_cnn(size, tmp / f"cnn_{size}", args.seed)
-            except ImportError as exc:
-                print(f"(skipping the on-the-fly CNN at {size}: {exc}; install the train extra)", file=sys.stderr)
+            if size not in built:
                 continue
+            rep = built[size]
             for prov in providers:
                 for prec in ("fp32", "fp16", "int8"):
                     if prec == "int8" and prov != "CPUExecutionProvider":

@@ -63,12 +63,39 @@ def test_strehl_agrees_with_marechal_for_small_aberrations(science):
     assert s == pytest.approx(science.strehl_marechal(opd), abs=0.02)
 
 
+def _tilt(lambda_over_d: float, axis: int = 1) -> np.ndarray:
+    """OPD (nm) of a pure tilt moving the PSF by ``lambda_over_d`` at 1.6 um on the 40-px pupil."""
+    coord = np.indices((40, 40))[axis] - 19.5
+    return (lambda_over_d * 1600.0 * coord / 40).astype(np.float32)
+
+
+@pytest.mark.parametrize("shift", [0.1, 0.25, 0.37, 1.3])
+def test_a_pure_tilt_keeps_strehl_one_wherever_the_psf_falls(science, shift):
+    """2 px per lambda/D: the peak pixel of a 0.25 lambda/D tilt reads 0.84; the Strehl must not."""
+    opd = _tilt(shift) + _tilt(shift / 3, axis=0)
+    assert science.strehl(opd) == pytest.approx(1.0, abs=1e-4)
+    science.reset()
+    for _ in range(3):
+        science.accumulate(opd, with_strehl=False)
+    assert science.strehl_long == pytest.approx(1.0, abs=1e-4)
+    if shift == 0.25:
+        assert science.psf(opd).max() < 0.9  # the sampled image really misses the peak (the test has teeth)
+
+
+def test_strehl_does_not_depend_on_where_an_aberrated_psf_falls(science):
+    rng = np.random.default_rng(5)
+    opd = rng.normal(0, 60.0, (40, 40)).astype(np.float32)
+    values = [science.strehl(opd + _tilt(s)) for s in (0.0, 0.13, 0.25, 0.5)]
+    assert max(values) - min(values) < 1e-3
+
+
 def test_long_exposure_strehl_is_the_peak_of_the_mean_psf(science):
     science.reset()
-    y, x = np.indices((40, 40))
     for tilt in (-1, 1):                                           # +-0.2 lambda/D along x at 1.6 um
-        science.accumulate((tilt * 0.2 * 1600.0 * (x - 19.5) / 40).astype(np.float32))
-    assert science.strehl_long < 1.0
+        _, s = science.accumulate(_tilt(0.2 * tilt))
+        assert s == pytest.approx(1.0, abs=1e-4)                   # each frame alone is diffraction limited
+    # the mean of two PSFs 0.4 lambda/D apart: between the sampled peak and 1
+    assert science.long_exposure.max() - 1e-6 <= science.strehl_long < 0.9
     assert science.long_exposure.shape == (48, 48)
     science.reset()
     assert science.strehl_long == 0.0

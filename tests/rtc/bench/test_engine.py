@@ -19,3 +19,32 @@ def test_bench_engine_small_writes_json(tmp_path):
     for r in rows:
         assert {"case", "size", "provider", "precision_executed", "median_us", "p99_us", "max_us"} <= set(r)
     assert main(["--sizes", "huge"]) == 2
+
+
+@pytest.mark.bench
+def test_bench_engine_runs_on_a_control_computer_without_torch_or_onnx(tmp_path, monkeypatch, capsys):
+    """The control computer has no train extra: the engine benchmark still times what it can."""
+    import sys
+
+    from rtc.bench.engine import main
+
+    for name in ("torch", "onnx"):
+        monkeypatch.setitem(sys.modules, name, None)  # `import torch` raises ImportError
+    out = tmp_path / "bench.json"
+    assert main(["--sizes", "small", "--iters", "20", "--providers", "cpu", "--json", str(out)]) == 0
+    cases = {r["case"] for r in json.loads(out.read_text())}
+    assert {"dense-mvm-numpy", "linear-engine"} <= cases and not any(c.startswith("cnn") for c in cases)
+    assert "install the train extra" in capsys.readouterr().err
+
+
+@pytest.mark.bench
+def test_exporter_messages_stay_out_of_the_table(tmp_path, capfd):
+    from rtc.bench.engine import main
+
+    assert main(["--sizes", "small", "--iters", "10", "--providers", "cpu"]) == 0
+    captured = capfd.readouterr()
+    table = captured.out.splitlines()
+    head = next(i for i, line in enumerate(table) if line.startswith("case"))
+    assert all(len(line.split()) >= 7 for line in table[head + 1:])  # only table rows after the header
+    noisy = [line for line in captured.err.splitlines() if "quantiz" in line.lower() and "kept out" not in line]
+    assert not noisy, noisy
