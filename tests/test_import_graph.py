@@ -27,7 +27,7 @@ ALLOWED: dict[str, set[str]] = {
     "rtc": {"engines"},
     "rtc.daemon": BASE | {"rtc"},
     "rtc.record": BASE | {"rtc"},
-    "rtc.offline": BASE | {"sim_hw", "rtc"},
+    "rtc.offline": BASE | {"sim_hw", "rtc", "rtc.daemon"},  # evaluations use the daemon's own controller
     "rtc.demo": BASE | {"sim_hw", "rtc", "rtc.daemon", "rtc.record", "rtc.offline"},
     "rtc.bench": BASE | {"sim_hw", "rtc", "rtc.daemon", "rtc.record", "rtc.offline"},
     "rtc.view": {"streams", "rtc"},

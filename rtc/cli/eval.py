@@ -20,12 +20,24 @@ import math
 import sys
 from pathlib import Path
 
+from rtc.errors import RtcError
 from rtc.paths import MODELS_DIR
 
 __all__ = ["main"]
 
 log = logging.getLogger(__name__)
 
+
+
+def _psd_index(text: str) -> float:
+    from rtc.offline.evaluate import KOLMOGOROV
+
+    if text.lower() == "kolmogorov":
+        return KOLMOGOROV
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: a number or 'kolmogorov'") from None
 
 
 def _build_parser() -> argparse.ArgumentParser:
@@ -46,11 +58,77 @@ def _build_parser() -> argparse.ArgumentParser:
     d.add_argument("--magnitudes", type=float, nargs="*", default=[5.0, 8.0, 11.0],
                    help="noisy guide-star magnitudes (default 5 8 11); noiseless is always included")
     d.add_argument("--draws", type=int, default=12, help="wavefronts per rms value (default 12)")
-    d.add_argument("--psd-index", type=float, default=-2.0, help="PSD power-law index (default -2)")
+    d.add_argument("--psd-index", type=_psd_index, default=-2.0,
+                   help="PSD power-law index, or 'kolmogorov' (-11/3) (default -2)")
+    d.add_argument("--out-of-band", type=float, default=0.0, metavar="F",
+                   help="add an out-of-band wavefront of F x the in-band rms to each draw (default 0)")
     d.add_argument("--seed", type=int, default=1234)
     d.add_argument("--no-plot", action="store_true", help="JSON only (no matplotlib)")
     d.add_argument("--quiet", action="store_true", help="no progress bar")
+    c = sub.add_parser("closed-loop", help="Strehl vs guide-star magnitude, seeing and seed (gains optimised)",
+                       description="Closed-loop sweeps in lockstep simulated time for CNN + unmodulated, linear + "
+                       "modulated and linear + unmodulated; each point's loop gain is optimised (and the modulated "
+                       "baseline's high-order gain factor). Resumable: runs already in OUT/runs are kept.")
+    c.add_argument("--sim", default="small", help="simulator config (default small)")
+    c.add_argument("--systems", default=",".join(("cnn-unmod", "linear-mod", "linear-unmod")),
+                   help="comma list of cnn-unmod, linear-mod, linear-unmod")
+    c.add_argument("--magnitudes", type=float, nargs="+", default=[4.0, 8.0, 10.0, 12.0, 14.0])
+    c.add_argument("--seeing", nargs="+", default=["0.16:1"], metavar="R0:WIND",
+                   help="r0 at 500 nm (m) and wind-speed scale pairs (default 0.16:1)")
+    c.add_argument("--seeds", type=int, nargs="+", default=[1, 2])
+    c.add_argument("--gains", type=float, nargs="+", default=[0.2, 0.35, 0.5, 0.7])
+    c.add_argument("--ho-factors", type=float, nargs="+", default=[1.0, 1.5],
+                   help="high-order gain factors tried for linear + modulated (default 1 1.5)")
+    c.add_argument("--frames", type=int, default=2000, help="frames per run (default 2000 = 1 s at 2 kHz)")
+    c.add_argument("--settle", type=int, default=500, help="frames before the long exposure (default 500)")
+    c.add_argument("--models", default="", help="models folder (default engines/models)")
+    c.add_argument("--workers", type=int, default=2, help="processes (default 2)")
+    c.add_argument("--out", default="closed_loop", help="output directory (default ./closed_loop)")
+    c.add_argument("--quiet", action="store_true")
     return p
+
+
+def _closed_loop(args: argparse.Namespace) -> int:
+    from rtc.offline.closed_loop import (
+        SYSTEMS,
+        SweepConfig,
+        plot,
+        summarise,
+        sweep,
+        table,
+    )
+
+    systems = tuple(s for s in args.systems.split(",") if s)
+    bad = [s for s in systems if s not in SYSTEMS]
+    try:
+        seeing = tuple(tuple(float(v) for v in item.split(":")) for item in args.seeing)
+    except ValueError:
+        seeing = ((),)
+    if bad or any(len(s) != 2 for s in seeing) or args.frames <= args.settle or args.workers < 1:
+        print(f"rtc eval closed-loop: bad arguments (systems {bad or 'ok'}, --seeing R0:WIND, "
+              "--frames > --settle, --workers >= 1)", file=sys.stderr)
+        return 2
+    cfg = SweepConfig(sim=args.sim, systems=systems, magnitudes=tuple(args.magnitudes), seeing=seeing,
+                      seeds=tuple(args.seeds), gains=tuple(args.gains), high_order_factors=tuple(args.ho_factors),
+                      frames=args.frames, settle=args.settle, models_dir=args.models)
+    out = Path(args.out)
+    try:
+        runs = sweep(cfg, out, workers=args.workers, progress=not args.quiet)
+    except (RtcError, OSError, ValueError) as exc:
+        print(f"rtc eval closed-loop: {exc}", file=sys.stderr)
+        return 1
+    rows = summarise(runs)
+    (out / "closed_loop.json").write_text(json.dumps(rows, indent=1))
+    title = (f"Closed loop, {args.sim} config, lockstep 2 kHz, {args.frames} frames ({args.settle} settling), "
+             f"seeds {', '.join(map(str, args.seeds))}")
+    try:
+        plot(rows, out / "strehl_vs_magnitude.png", title)
+        figure = f" and {out / 'strehl_vs_magnitude.png'}"
+    except ImportError:
+        figure = " (no PNG: matplotlib not installed)"
+    print(table(rows))
+    print(f"wrote {out / 'closed_loop.json'}{figure}")
+    return 0
 
 
 def _linear_case(path: str | None, default_name: str, bench, sim: str, modulated: bool, quiet: bool):
@@ -89,7 +167,7 @@ def _dynamic_range(args: argparse.Namespace) -> int:
     try:
         cfg = DynamicRangeConfig(rms_min_nm=args.rms[0], rms_max_nm=args.rms[1], n_rms=int(args.rms[2]),
                                  magnitudes=tuple(args.magnitudes), n_draws=args.draws, psd_index=args.psd_index,
-                                 seed=args.seed)
+                                 out_of_band_fraction=args.out_of_band, seed=args.seed)
         bench = sim_bench(args.sim, None, 0)
         cases = []
         if not args.no_cnn:
@@ -126,6 +204,8 @@ def main(argv: list[str] | None = None) -> int:
                   file=sys.stderr)
             return 2
         return _dynamic_range(args)
+    if args.what == "closed-loop":
+        return _closed_loop(args)
     return 2
 
 

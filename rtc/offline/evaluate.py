@@ -21,9 +21,12 @@ import numpy as np
 from conftree import bounds
 from rtc.offline.errors import DatagenError
 from rtc.offline.progress import Progress
-from rtc.offline.screens import power_law_coefficients
+from rtc.offline.screens import out_of_band_residual, power_law_coefficients
 
-__all__ = ["DynamicRangeConfig", "EvalCase", "dynamic_range", "plot_dynamic_range", "summary_table"]
+__all__ = ["KOLMOGOROV", "DynamicRangeConfig", "EvalCase", "dynamic_range", "plot_dynamic_range", "summary_table"]
+
+KOLMOGOROV = -11.0 / 3.0
+"""PSD index of Kolmogorov turbulence (phase PSD ~ k^-11/3)."""
 
 log = logging.getLogger(__name__)
 
@@ -43,7 +46,11 @@ class DynamicRangeConfig:
     n_draws: int = field(default=12, metadata=bounds(1, 10000))
     """Wavefronts per rms value (the same for every case and magnitude)."""
     psd_index: float = -2.0
-    """PSD index of the test wavefronts (middle of the training range)."""
+    """PSD index of the test wavefronts (-2: middle of the training range; Kolmogorov: -11/3, :data:`KOLMOGOROV`)."""
+    out_of_band_fraction: float = field(default=0.0, metadata=bounds(0.0, 10.0))
+    """rms of an out-of-band wavefront (orthogonal to every controlled mode) added to each draw, as a fraction of
+    its in-band rms: the closed-loop residual has one (the DM's fitting error) and the sensor sees it (aliasing).
+    The metric stays the in-band error."""
     seed: int = field(default=1234, metadata=bounds(0))
     """Draws use SeedSequence([seed, i_rms, j]); noise adds the magnitude index."""
 
@@ -126,9 +133,13 @@ def dynamic_range(
             power_law_coefficients(np.random.default_rng([cfg.seed, i, j]), drawer.freqs_cpp, np.array([rms]),
                                    np.array([cfg.psd_index]))[0] for j in range(cfg.n_draws)
         ]).astype(np.float32)
+        extra = [None] * cfg.n_draws
+        if cfg.out_of_band_fraction > 0:  # the same out-of-band wavefront for every sensor and magnitude
+            extra = [out_of_band_residual(np.random.default_rng([cfg.seed, i, j, 0]), drawer.sensor.phase,
+                                          drawer.pupil, cfg.out_of_band_fraction * rms) for j in range(cfg.n_draws)]
         for im, mag in enumerate(mags):
             for modulated, sensor in sensors.items():
-                raws = [sensor.raw_frame(a[j], mag, np.random.default_rng([cfg.seed, i, j, im + 1]))
+                raws = [sensor.raw_frame(a[j], mag, np.random.default_rng([cfg.seed, i, j, im + 1]), extra[j])
                         for j in range(cfg.n_draws)]
                 bar.update(cfg.n_draws)
                 for ic, c in enumerate(cases):
@@ -158,6 +169,7 @@ def dynamic_range(
         "rms_nm": rms_values.round(3).tolist(),
         "magnitudes": [None if math.isnan(m) else float(m) for m in mags],
         "psd_index": cfg.psd_index,
+        "out_of_band_fraction": cfg.out_of_band_fraction,
         "n_draws": cfg.n_draws,
         "seed": cfg.seed,
         "n_modes": n_modes,
@@ -187,7 +199,7 @@ def plot_dynamic_range(result: dict[str, Any], path: Any) -> None:
     names = list(dict.fromkeys(r["case"] for r in result["cases"]))
     mags = result["magnitudes"]
     cmap = plt.get_cmap("viridis")
-    fig, ax = plt.subplots(figsize=(7.5, 5))
+    fig, ax = plt.subplots(figsize=(10, 5))
     for r in result["cases"]:
         im = mags.index(r["magnitude"])
         colour = "black" if r["magnitude"] is None else cmap(im / max(len(mags) - 1, 1))
@@ -200,9 +212,13 @@ def plot_dynamic_range(result: dict[str, Any], path: Any) -> None:
     ax.set_yscale("log")
     ax.set_xlabel("input wavefront rms (nm)")
     ax.set_ylabel("residual rms / input rms (median)")
-    ax.set_title(f"Open-loop dynamic range ({result['n_modes']} modes, PSD index {result['psd_index']:g})")
+    spectrum = ("Kolmogorov" if abs(result["psd_index"] - KOLMOGOROV) < 1e-6 else f"PSD index {result['psd_index']:.2g}")
+    oob = result.get("out_of_band_fraction", 0.0)
+    ax.set_title(f"Open-loop dynamic range: {result['n_modes']} modes, {spectrum}"
+                 + (f", out-of-band {oob:g} x in-band" if oob else "") + f", {result['n_draws']} draws, "
+                 f"seed {result['seed']}", fontsize=9)
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7, ncol=2)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)  # outside: hides nothing
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

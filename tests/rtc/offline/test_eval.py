@@ -62,3 +62,26 @@ def test_eval_cli_help_and_usage_errors():
     assert main(["dynamic-range", "--help"]) == 0
     assert main(["dynamic-range", "--draws", "0"]) == 2
     assert main([]) == 2
+
+
+def test_out_of_band_content_raises_the_linear_error_and_is_recorded(tmp_path):
+    """The same draws with an out-of-band wavefront on top: aliasing makes the small-signal error grow."""
+    bench = FakeBench()
+    path = save_calibration(tmp_path / "u.npz", calibrate(SimBackend(bench, False), progress=False),
+                            basis_id="fake-12")
+    cases = [EvalCase("unmod+linear", load_engine(path), False, str(path))]
+    base = DynamicRangeConfig(rms_min_nm=5, rms_max_nm=20, n_rms=2, magnitudes=(), n_draws=3)
+    clean = dynamic_range(bench, cases, base, progress=False)
+    dirty = dynamic_range(bench, cases, DynamicRangeConfig(**{**base.__dict__, "out_of_band_fraction": 1.0}),
+                          progress=False)
+    assert dirty["out_of_band_fraction"] == 1.0 and clean["out_of_band_fraction"] == 0.0
+    e_clean = np.array(clean["cases"][0]["rel_error_median"])
+    e_dirty = np.array(dirty["cases"][0]["rel_error_median"])
+    assert np.all(e_dirty > e_clean)
+
+
+def test_kolmogorov_is_accepted_by_the_cli():
+    from rtc.cli.eval import _psd_index
+    from rtc.offline.evaluate import KOLMOGOROV
+
+    assert _psd_index("kolmogorov") == KOLMOGOROV and _psd_index("-2.5") == -2.5
