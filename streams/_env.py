@@ -1,14 +1,20 @@
-"""What the host provides to streams: the stream directory, the ISIO clock, and process liveness.
+"""What the host provides to streams: the stream directory, file mode and group, the ISIO clock, process liveness.
 
 Directory: ``$MILK_SHM_DIR`` -> ``/milk/shm`` -> ``/tmp``, as the C library resolves it (but re-read at each call,
 not cached per process, so tests and tools can switch directories). Clock: ``CLOCK_ISIO`` = ``CLOCK_TAI`` where
 the platform defines it (ImageStreamIO since 2023-05), else ``CLOCK_REALTIME``. TAI equals REALTIME unless the
 kernel's TAI offset is configured (then it is 37 s ahead): compare stream times with :func:`now_ns`, never with
 :func:`time.time`.
+
+Permissions: the C library makes every stream 0666 (after ``umask(0)``); ours are 0660 unless ``$MILK_SHM_MODE``
+(octal, e.g. ``0666``) says otherwise, and ``$MILK_SHM_GROUP`` (a group name or gid) gives new files to a group
+shared by the users of the streams (camera, RTC and operators often run as different users). The names extend
+milk's own ``MILK_SHM_DIR``: the same site configuration sets all three, for the same directory.
 """
 
 from __future__ import annotations
 
+import grp
 import logging
 import os
 import re
@@ -60,6 +66,57 @@ def check_name(name: str) -> str:
 def stream_path(name: str) -> Path:
     """Return ``<shm_dir()>/<name>.im.shm``."""
     return shm_dir() / f"{check_name(name)}{SUFFIX}"
+
+
+def shm_mode(mode: int | None) -> int:
+    """The permission bits for a new stream file: ``mode``, else ``$MILK_SHM_MODE`` (octal), else 0660.
+
+    Raises
+    ------
+    StreamValueError
+        Not an integer in 0..0o7777 (naming the variable when it came from the environment).
+    """
+    where = "mode"
+    if mode is None:
+        env = os.environ.get("MILK_SHM_MODE", "").strip()
+        if not env:
+            return 0o660
+        where = f"MILK_SHM_MODE={env!r}"
+        try:
+            mode = int(env, 8)
+        except ValueError:
+            raise StreamValueError(f"{where} is not an octal file mode (e.g. 0660 or 0666)") from None
+    if isinstance(mode, bool) or not isinstance(mode, int) or not 0 <= mode <= 0o7777:
+        raise StreamValueError(f"{where}: {mode!r} is not a file mode (an integer in 0..0o7777, e.g. 0o660)")
+    return mode
+
+
+def shm_group(group: int | str | None) -> int | None:
+    """The gid to give a new stream file to: ``group`` (name or gid), else ``$MILK_SHM_GROUP``, else None (keep).
+
+    Raises
+    ------
+    StreamValueError
+        An unknown group name, or a gid out of range.
+    """
+    where = "group"
+    if group is None:
+        group = os.environ.get("MILK_SHM_GROUP", "").strip() or None
+        if group is None:
+            return None
+        where = "MILK_SHM_GROUP"
+    if isinstance(group, str) and group.isdigit():
+        group = int(group)
+    if isinstance(group, bool) or not isinstance(group, int | str):
+        raise StreamValueError(f"{where}={group!r} must be a group name or a gid")
+    if isinstance(group, int):
+        if not 0 <= group < 2**32 - 1:
+            raise StreamValueError(f"{where}={group} is not a valid gid")
+        return group
+    try:
+        return grp.getgrnam(group).gr_gid
+    except KeyError:
+        raise StreamValueError(f"{where}={group!r}: no such group on this host") from None
 
 
 def now_ns() -> int:

@@ -108,6 +108,26 @@ assert ctypes.sizeof(ProcTrace) == PROCTRACE_SIZE and ctypes.sizeof(CBFrameMD) =
 assert ctypes.sizeof(Keyword) == KEYWORD_SIZE and Keyword.value.offset == 24 and Keyword.cnt.offset == 40
 
 
+def _word(struct_type: type, field: str) -> int:
+    off = getattr(struct_type, field).offset
+    assert off % 8 == 0, field
+    return off // 8
+
+
+# Indices of the header fields the hot paths read through flat memoryviews of the mapping (the only home of
+# these numbers): uint64 words of the metadata (a timespec is two words), the byte of ``write``, uint64 words
+# of one STREAM_PROC_TRACE, and uint32 words per sem_t (its value is the first).
+Q_ATIME = _word(Metadata, "atime")
+Q_WTIME = _word(Metadata, "writetime")
+Q_INODE = _word(Metadata, "inode")
+Q_CNT0 = _word(Metadata, "cnt0")
+Q_CNT1 = _word(Metadata, "cnt1")
+B_WRITE = Metadata.write.offset
+TRQ_INODE = _word(ProcTrace, "trigger_inode")
+TRQ_CNT0 = _word(ProcTrace, "cnt0")
+SEM_WORDS = SEM_T_SIZE // 4
+
+
 class NotReadyError(StreamFormatError):
     """The version string is still empty: the creator has not finished (or died while creating)."""
 
@@ -237,6 +257,17 @@ def shape_to_size(shape: tuple[int, ...]) -> tuple[int, ...]:
     return tuple(reversed(shape))
 
 
+def check_circular(naxis: int, imagetype: int, where: str, error: type[Exception]) -> None:
+    """Refuse the CIRCULAR_BUFFER image type on fewer than 3 axes, with ImageStreamIO 2.00's own test and words.
+
+    The C library checks ``(imagetype & 0xF000F) == CIRCULAR_BUFFER`` (the type bits alone, no z-axis meaning)
+    in ``ImageStreamIO_image_sizing``, at creation and at open.
+    """
+    if (imagetype & 0xF000F) == CIRCULAR_BUFFER and naxis != 3:
+        raise error(f"{where}: temporal circular buffer needs 3 dimensions (imagetype {imagetype:#x} with "
+                    f"naxis={naxis}; ImageStreamIO refuses it too)")
+
+
 def layout_for(shape: tuple[int, ...], dtype: np.dtype, nb_kw: int, nb_sem: int, cbsize: int,
                imagetype: int) -> Layout:
     """Check creation parameters and return their :class:`Layout`.
@@ -244,7 +275,8 @@ def layout_for(shape: tuple[int, ...], dtype: np.dtype, nb_kw: int, nb_sem: int,
     Raises
     ------
     StreamValueError
-        Shape not 1-3 positive axes, dtype without an ISIO code, counts out of range.
+        Shape not 1-3 positive axes, dtype without an ISIO code, counts out of range, or the circular-buffer
+        image type on fewer than 3 axes.
     """
     shape = tuple(int(n) for n in shape)
     if not 1 <= len(shape) <= 3 or any(n <= 0 or n >= 2**32 for n in shape):
@@ -257,6 +289,7 @@ def layout_for(shape: tuple[int, ...], dtype: np.dtype, nb_kw: int, nb_sem: int,
                                ("cbsize", cbsize, 0, 2**31)):
         if not isinstance(val, int | np.integer) or not lo <= int(val) <= hi:
             raise StreamValueError(f"{label}={val!r} must be an integer in [{lo}, {hi}]")
+    check_circular(len(shape), int(imagetype), f"stream shape {shape}", StreamValueError)
     lay = Layout(shape_to_size(shape), CODES[dt], int(nb_kw), int(nb_sem), int(cbsize), int(imagetype))
     if lay.nelement > MAX_NELEMENT:
         raise StreamValueError(f"stream shape {shape} has {lay.nelement} elements, more than ISIO's 1e10")
@@ -278,7 +311,8 @@ def validate(md: Metadata, file_size: int, where: str) -> Layout:
     Raises
     ------
     StreamFormatError
-        Wrong version, out-of-range naxis/size/datatype/counts, GPU stream, or a file size that differs from
+        Wrong version, out-of-range naxis/size/datatype/counts, a circular-buffer image type on fewer than 3
+        axes, GPU stream, or a file size that differs from
         the one the metadata implies (the message says which known variant it looks like).
     """
     if file_size < METADATA_SIZE:
@@ -290,6 +324,7 @@ def validate(md: Metadata, file_size: int, where: str) -> Layout:
                                 "re-create the stream with a 2.00 writer")
     if not 1 <= md.naxis <= 3:
         raise StreamFormatError(f"{where}: naxis={md.naxis}, must be 1, 2 or 3")
+    check_circular(md.naxis, md.imagetype, where, StreamFormatError)
     size = tuple(int(md.size[i]) for i in range(md.naxis))
     if any(n == 0 for n in size):
         raise StreamFormatError(f"{where}: zero-length axis in size={size}")

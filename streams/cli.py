@@ -25,7 +25,8 @@ from .stream import Stream, list_streams
 def _build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="rtc streams", description=__doc__.split("\n\n")[1],
-        epilog="environment: MILK_SHM_DIR (stream directory; default /milk/shm, then /tmp)",
+        epilog="environment: MILK_SHM_DIR (stream directory; default /milk/shm, then /tmp); MILK_SHM_MODE, "
+               "MILK_SHM_GROUP (octal mode and group of streams our writers create; default 0660, own group)",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
     ls = sub.add_parser("list", help="all streams: inode name type shape cnt0 PIDs rate state")

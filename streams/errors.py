@@ -12,6 +12,7 @@ __all__ = [
     "StreamNotFoundError",
     "StreamBusyError",
     "StreamBrokenError",
+    "StreamResizedError",
     "StreamClosedError",
     "StreamValueError",
     "WouldBlock",
@@ -40,6 +41,11 @@ class StreamBusyError(StreamError):
 class StreamBrokenError(StreamError):
     """The stream cannot deliver frames: its writer died mid-write (``write == 1``), or it was re-created
     with a shape/type that an open reader cannot follow."""
+
+
+class StreamResizedError(StreamBrokenError):
+    """The stream file's size changed under an open mapping (``truncate`` or another tool): touching the pages
+    past the new end would kill the process with SIGBUS, so nothing is touched; re-create the stream."""
 
 
 class StreamClosedError(StreamError):

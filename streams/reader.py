@@ -1,85 +1,39 @@
-"""``StreamReader`` and ``Frame``: the consumer side of a stream (daemon, recorder, DM, tools).
+"""``StreamReader``: the consumer side of a stream (daemon, recorder, DM, tools); it returns ``Frame`` objects.
 
-A reader claims its own semaphore slot (``semReadPID``), drains stale posts, then waits for frames with
-``sem_timedwait`` (GIL released) in slices of at most :data:`SLICE_S`; between slices it checks the file's
-inode (a re-created stream is reopened transparently) and the writer's health (a writer that died with
-``write == 1`` raises :class:`StreamBrokenError`, never an endless wait). ``cnt0`` is the truth and posts are
-only wake-ups: a frame is new when ``cnt0`` differs from the last one returned, and frames skipped in between
-are counted as missed. Copies are consistent by a seqlock on ``write`` and ``cnt0``.
+A reader claims its own semaphore slot (``semReadPID``), drains stale posts, then waits for frames on its
+semaphore (a futex wait, GIL released: see :class:`streams._sem.Waiter`) in slices of at most :data:`SLICE_S`;
+between slices it checks the file's inode (a re-created stream is reopened transparently) and the writer's
+health (a writer that died with ``write == 1`` raises :class:`StreamBrokenError`, never an endless wait; a dead
+creator does not matter while the writer lives). ``cnt0`` is the truth and posts are only wake-ups: a frame is
+new when ``cnt0`` differs from the last one returned, and frames skipped in between are counted as missed.
+Copies are consistent by a seqlock on ``write`` and ``cnt0``. The file's size is checked (one ``lseek``) before
+each read touches the mapping, and again after a timeout: a truncated file raises
+:class:`~streams.StreamResizedError` instead of a SIGBUS. Only what the caller does with :attr:`array` between
+calls is outside that check.
 """
 
 from __future__ import annotations
 
 import os
 import time
-from dataclasses import dataclass
 
 import numpy as np
 
 from . import _sem, _slots
+from ._fastpath import new_frame
+from ._frame import Frame
 from ._env import pid_alive
-from ._layout import NotReadyError
+from ._layout import B_WRITE, Q_ATIME, Q_CNT0, Q_CNT1, Q_WTIME, SEM_WORDS, TRQ_CNT0, TRQ_INODE, NotReadyError
+from ._mapped import MappedStream
 from .errors import (StreamBrokenError, StreamClosedError, StreamNotFoundError, StreamValueError,
                      WouldBlock)
-from .stream import Stream
 
-SLICE_S = 0.1  # longest single sem_timedwait: bounds how late a re-creation or a dead writer is noticed
+__all__ = ["SLICE_S", "Frame", "StreamReader"]
+
+SLICE_S = 0.1  # longest single futex wait: bounds how late a re-creation or a dead writer is noticed
 PYMILK_GRACE_S = 0.0002  # pyMilk bumps cnt0 just after clearing write: watch for it this long after a wake
-
-
-_CNT0, _CNT1, _ATIME, _WTIME, _WRITE = 33, 34, 23, 25, 288  # indices into Stream._mdq / Stream._mdb
-_TR_INODE, _TR_CNT0 = 1, 7  # indices into Stream._trq (streamproctrace[0] as uint64 words)
 _NS = 1_000_000_000
-
-
-@dataclass(frozen=True)
-class Frame:
-    """One consistent frame.
-
-    Attributes
-    ----------
-    data : numpy.ndarray
-        The pixels (the ``out`` array when one was given).
-    cnt0 : int
-        Frame counter of this frame.
-    cnt1 : int
-        ``cnt1`` at the time of the frame.
-    atime_ns, writetime_ns : int
-        Acquisition and write times, CLOCK_ISIO (TAI where defined) nanoseconds.
-    missed : int
-        Frames written since the previous frame this reader returned, and skipped.
-    trigger_cnt0, trigger_inode : int
-        From ``streamproctrace[0]``: ``cnt0`` and inode of the input frame that triggered this write (0 if the
-        writer did not record one).
-    """
-
-    data: np.ndarray
-    cnt0: int
-    cnt1: int
-    atime_ns: int
-    writetime_ns: int
-    missed: int
-    trigger_cnt0: int
-    trigger_inode: int
-
-
-_new = object.__new__
-
-
-def _frame(data: np.ndarray, cnt0: int, cnt1: int, atime_ns: int, writetime_ns: int, missed: int,
-           trigger_cnt0: int, trigger_inode: int) -> Frame:
-    """Build a Frame without the frozen-dataclass ``__init__`` (about 3x cheaper: this is the hot path)."""
-    f = _new(Frame)
-    d = f.__dict__
-    d["data"] = data
-    d["cnt0"] = cnt0
-    d["cnt1"] = cnt1
-    d["atime_ns"] = atime_ns
-    d["writetime_ns"] = writetime_ns
-    d["missed"] = missed
-    d["trigger_cnt0"] = trigger_cnt0
-    d["trigger_inode"] = trigger_inode
-    return f
+_lseek = os.lseek
 
 
 class StreamReader:
@@ -88,7 +42,7 @@ class StreamReader:
     Parameters
     ----------
     stream : str or Stream
-        Stream name (opened, and closed with the reader) or an open :class:`Stream` (left open).
+        Stream name (opened, and closed with the reader) or an open :class:`~streams.Stream` (left open).
     sem_index : int
         Preferred semaphore slot (-1: first free).
     open_timeout : float or None
@@ -106,12 +60,12 @@ class StreamReader:
         As :meth:`Stream.open`.
     """
 
-    def __init__(self, stream: str | Stream, *, sem_index: int = -1, open_timeout: float | None = None,
+    def __init__(self, stream: str | MappedStream, *, sem_index: int = -1, open_timeout: float | None = None,
                  every_frame: bool = False) -> None:
-        if isinstance(stream, Stream):
+        if isinstance(stream, MappedStream):
             self._s, self._owns = stream, False
         else:
-            self._s, self._owns = Stream.open(stream, timeout=open_timeout), True
+            self._s, self._owns = MappedStream.open(stream, timeout=open_timeout), True
         self.name = self._s.name
         self.missed_frames = 0
         self.torn_retries = 0
@@ -130,6 +84,7 @@ class StreamReader:
 
     def _attach(self, preferred: int) -> None:
         s = self._s
+        s._live()  # the file still has its size: the claim and the flush touch it
         self.sem_index = _slots.claim(s._read_pids, s._file_id, self.name, preferred)
         self._waiter = _sem.Waiter(s._sem_addrs[self.sem_index])
         self._addr = s._sem_addrs[self.sem_index]
@@ -137,7 +92,7 @@ class StreamReader:
 
     # ------------------------------------------------------------------ properties
     @property
-    def stream(self) -> Stream:
+    def stream(self) -> MappedStream:
         """The mapped stream (replaced after a re-creation)."""
         return self._s
 
@@ -176,6 +131,8 @@ class StreamReader:
             No new frame within ``timeout``.
         StreamBrokenError
             Writer died mid-write, or the stream was re-created with another shape/dtype.
+        StreamResizedError
+            The file was truncated (or grown) under the mapping; nothing was touched.
         StreamClosedError
             The reader was closed.
         """
@@ -214,23 +171,26 @@ class StreamReader:
             No new frame within ``timeout`` (after a health check: re-creation, dead writer).
         """
         self._live()
-        q, last = self._s._mdq, self._last
-        if q[_CNT0] == last:
+        s = self._s
+        q, last, fd, size = s._mdq, self._last, s._fd, s._size
+        if q[Q_CNT0] == last:
             clock, yld = time.monotonic_ns, os.sched_yield
             end = clock() + int(timeout * 1e9)
-            while q[_CNT0] == last:
+            while q[Q_CNT0] == last:
                 if clock() > end:
                     self._check_health()
                     raise TimeoutError(self._timeout_message(timeout))
                 if yield_cpu:
                     yld()
+                if _lseek(fd, 0, 2) != size:  # before the next read of the header (and the copy after it)
+                    s._resized()
         return self._take(out, time.monotonic() + SLICE_S)
 
     def wait(self, timeout: float | None = 1.0) -> int:
         """Wait for a new frame without copying it; return its ``cnt0`` (then read :attr:`array` zero-copy)."""
         deadline = None if timeout is None else time.monotonic() + timeout
         self._wait_new(deadline, timeout)
-        c = self._s._mdq[_CNT0]
+        c = self._s._mdq[Q_CNT0]
         self._count(c)
         return c
 
@@ -249,11 +209,11 @@ class StreamReader:
         """Return once ``cnt0`` differs from the last frame returned."""
         waited = False
         while True:
-            md = self._live()
+            md = self._live()  # closed? resized? (before anything touches the mapping)
             q = self._s._mdq
-            if q[_CNT0] != self._last:
+            if q[Q_CNT0] != self._last:
                 # posts for frames we are about to take would cause spurious wakes later
-                if not waited and self._s._semvals[8 * self.sem_index]:
+                if not waited and self._s._semvals[SEM_WORDS * self.sem_index]:
                     _sem.sem_flush(self._addr)
                 return
             left = SLICE_S if deadline is None else deadline - time.monotonic()
@@ -262,7 +222,7 @@ class StreamReader:
                 raise TimeoutError(self._timeout_message(timeout))
             waited = True
             if self._waiter.wait(min(left, SLICE_S)):
-                if q[_CNT0] != self._last:  # the usual wake: straight back to the caller
+                if q[Q_CNT0] != self._last:  # the usual wake: straight back to the caller
                     return
                 self._after_empty_wake(md, deadline)
             else:
@@ -305,23 +265,23 @@ class StreamReader:
         src, q, b, trq = s.array, s._mdq, s._mdb, s._trq
         catch_up = self._every and s._cb is not None
         while True:
-            if b[_WRITE]:
+            if b[B_WRITE]:
                 self._await_write_clear(s._md, deadline)
-            c = q[_CNT0]
+            c = q[Q_CNT0]
             if catch_up and c > self._last + 1:  # fell behind (or lost a copy to a newer frame)
                 frame = self._take_cb(out, c)
                 if frame is not None:
                     return frame
             np.copyto(out, src)
-            cnt1, at, wt = q[_CNT1], q[_ATIME] * _NS + q[_ATIME + 1], q[_WTIME] * _NS + q[_WTIME + 1]
-            tc, ti = trq[_TR_CNT0], trq[_TR_INODE]
-            if not b[_WRITE] and q[_CNT0] == c:
+            cnt1, at, wt = q[Q_CNT1], q[Q_ATIME] * _NS + q[Q_ATIME + 1], q[Q_WTIME] * _NS + q[Q_WTIME + 1]
+            tc, ti = trq[TRQ_CNT0], trq[TRQ_INODE]
+            if not b[B_WRITE] and q[Q_CNT0] == c:
                 break
             self.torn_retries += 1  # the writer overwrote the frame during our copy: copy again
         missed = c - self._last - 1 if c > self._last + 1 else 0  # _count(), inlined: this is the hot path
         self.missed_frames += missed
         self._last = c
-        return _frame(out, c, cnt1, at, wt, missed, tc, ti)
+        return new_frame(out, c, cnt1, at, wt, missed, tc, ti)
 
     def _take_cb(self, out: np.ndarray, newest: int) -> Frame | None:
         """Copy the oldest unread frame still in the circular buffer, if untouched; else None."""
@@ -340,12 +300,12 @@ class StreamReader:
             self.torn_retries += 1
             return None
         self.caught_up += 1
-        return _frame(out, c, cnt1, at, wt, self._count(c), 0, 0)
+        return new_frame(out, c, cnt1, at, wt, self._count(c), 0, 0)
 
     # ------------------------------------------------------------------ health: re-creation, dead writer
     def _check_health(self) -> None:
         s = self._s
-        md = self._live()
+        md = self._live()  # resized: raises before anything else is read
         try:
             st = os.stat(s.path)
             if (st.st_dev, st.st_ino) != s._file_id:
@@ -353,20 +313,17 @@ class StreamReader:
                 return
         except FileNotFoundError:
             pass  # removed and not yet re-created: keep waiting
-        if md.write and not pid_alive(s.writer_pid()):
+        if md.write and not s.writer_alive():
             raise StreamBrokenError(f"stream {self.name!r}: writer PID {s.writer_pid()} died in the middle of a "
                                     f"write (write=1, cnt0={md.cnt0}); restart the writer, which re-creates it")
 
     def _reopen(self) -> None:
+        old = self._s
         try:
-            new = Stream.open(self.name)
+            new = old.reopen(close=False)
         except (StreamNotFoundError, NotReadyError):
             return  # the new file is not ready yet: try again at the next slice
-        old = self._s
-        if (new.shape, new.dtype) != (old.shape, old.dtype):
-            new.close()
-            raise StreamBrokenError(f"stream {self.name!r} was re-created as {new.shape} {new.dtype} (was "
-                                    f"{old.shape} {old.dtype}); open a new reader")
+        self._waiter.release()
         _slots.release(old._read_pids, old._file_id, self.sem_index)
         if self._owns:
             old.close()
@@ -379,7 +336,7 @@ class StreamReader:
         s = self._s
         wp = s.writer_pid()
         who = f"writer PID {wp} is running" if pid_alive(wp) else f"writer PID {wp} is not running"
-        return f"stream {self.name!r}: no new frame within {timeout} s (cnt0={s._md.cnt0}; {who})"
+        return f"stream {self.name!r}: no new frame within {timeout} s (cnt0={s._mdq[Q_CNT0]}; {who})"
 
     # ------------------------------------------------------------------ lifetime
     def close(self) -> None:
@@ -388,7 +345,8 @@ class StreamReader:
             return
         self._closed = True
         s = self._s
-        if not s.closed:
+        if not s.closed and _lseek(s._fd, 0, 2) == s._size:  # else the file (or its pages) is not ours to touch
+            self._waiter.release()
             _slots.release(s._read_pids, s._file_id, self.sem_index)
         if self._owns:
             s.close()

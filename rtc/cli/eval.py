@@ -85,7 +85,74 @@ def _build_parser() -> argparse.ArgumentParser:
     c.add_argument("--workers", type=int, default=2, help="processes (default 2)")
     c.add_argument("--out", default="closed_loop", help="output directory (default ./closed_loop)")
     c.add_argument("--quiet", action="store_true")
+    b = sub.add_parser("budget", help="error budget (fitting, servo-lag, aliasing, noise) and transfer functions",
+                       description="For each system, three lockstep runs on the same turbulence (oracle sensor, "
+                       "noiseless camera, noisy camera) split the residual into fitting, servo-lag, aliasing + "
+                       "reconstruction and noise, and give the measured rejection and noise transfer functions "
+                       "against the integrator theory.")
+    b.add_argument("--sim", default="small")
+    b.add_argument("--systems", default="cnn-unmod,linear-mod")
+    b.add_argument("--magnitude", type=float, default=8.0)
+    b.add_argument("--seed", type=int, default=1)
+    b.add_argument("--gain", type=float, default=0.4, help="loop gain when --gains-from does not give one")
+    b.add_argument("--gains-from", help="closed_loop.json of `rtc eval closed-loop`: its best gain per system")
+    b.add_argument("--frames", type=int, default=3000)
+    b.add_argument("--settle", type=int, default=500)
+    b.add_argument("--models", default="")
+    b.add_argument("--out", default="budget")
     return p
+
+
+def _budget(args: argparse.Namespace) -> int:
+    from rtc.offline.budget import error_budget, plot_transfer_functions
+    from rtc.offline.closed_loop import SYSTEMS, high_order_factors, load_system
+    from sim_hw import build_bench, load_sim_config
+
+    systems = [s for s in args.systems.split(",") if s]
+    if any(s not in SYSTEMS for s in systems) or args.frames - args.settle < 256:
+        print("rtc eval budget: --systems from cnn-unmod, linear-mod, linear-unmod; --frames - --settle >= 256",
+              file=sys.stderr)
+        return 2
+    chosen = {}
+    if args.gains_from:
+        for r in json.loads(Path(args.gains_from).read_text()):
+            if r["magnitude"] == args.magnitude:
+                chosen[r["system"]] = (r["gain"], r["ho_factor"])
+
+    def factory(noiseless: bool):
+        over = {"photons": {"magnitude": args.magnitude}}
+        if noiseless:
+            over["camera"] = {"model": "noiseless"}
+        return build_bench(load_sim_config(args.sim, over), args.seed)
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    results = {}
+    for s in systems:
+        gain, ho = chosen.get(s, (args.gain, 1.0))
+        engine = load_system(s, args.sim, args.models)
+        print(f"- {s}: gain {gain:g}, high-order factor {ho:g} (3 runs of {args.frames} frames)", file=sys.stderr)
+        results[s] = error_budget(factory, engine, SYSTEMS[s][1], gain=gain, frames=args.frames, settle=args.settle,
+                                  gain_factors=high_order_factors(engine.n_modes, ho))
+    keys = ("fitting_nm", "servo_lag_nm", "aliasing_reconstruction_nm", "noise_nm", "total_nm", "measured_total_nm",
+            "strehl_long")
+    print(f"error budget, {args.sim}, magnitude {args.magnitude:g}, seed {args.seed}, nm rms (Strehl at 1.6 µm)")
+    print(f"{'term':<28}" + "".join(f"{s:>16}" for s in systems))
+    for k in keys:
+        print(f"{k:<28}" + "".join(f"{results[s].get(k, 'diverged')!s:>16}" for s in systems))
+    plain = {s: {k: v for k, v in r.items() if k not in ("rtf", "rtf_oracle", "ntf", "theory")}
+             for s, r in results.items()}
+    (out / "budget.json").write_text(json.dumps({"sim": args.sim, "magnitude": args.magnitude, "seed": args.seed,
+                                                 "frames": args.frames, "settle": args.settle, "systems": plain},
+                                                indent=1))
+    try:
+        plot_transfer_functions(results, out / "transfer_functions.png",
+                                f"Transfer functions, {args.sim}, magnitude {args.magnitude:g}, seed {args.seed}, "
+                                f"2 kHz, {args.frames - args.settle} frames")
+    except ImportError:
+        pass
+    print(f"wrote {out / 'budget.json'}")
+    return 0
 
 
 def _closed_loop(args: argparse.Namespace) -> int:
@@ -206,6 +273,8 @@ def main(argv: list[str] | None = None) -> int:
         return _dynamic_range(args)
     if args.what == "closed-loop":
         return _closed_loop(args)
+    if args.what == "budget":
+        return _budget(args)
     return 2
 
 

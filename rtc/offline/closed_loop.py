@@ -22,7 +22,6 @@ interrupted sweep resumes where it stopped; ``summarise`` picks the best gain pe
 from __future__ import annotations
 
 import json
-import math
 import multiprocessing as mp
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -90,62 +89,38 @@ def _specs(cfg: SweepConfig) -> list[RunSpec]:
     return out
 
 
+def load_system(system: str, sim: str, models_dir: str = "") -> Any:
+    """The engine of ``system`` for simulator config ``sim`` (shipped models unless ``models_dir``)."""
+    from engines import load_engine
+    from rtc.paths import MODELS_DIR
+
+    suffix, _ = SYSTEMS[system]
+    path = (Path(models_dir) if models_dir else MODELS_DIR) / f"{Path(sim).stem}_{suffix}"
+    return load_engine(path, provider="cpu", **({"threads": 1} if path.suffix == ".onnx" else {}))
+
+
+def high_order_factors(n_modes: int, factor: float) -> np.ndarray | None:
+    """Per-mode gain factors: ``factor`` on the upper half of the modes (None when 1)."""
+    if factor == 1.0:
+        return None
+    f = np.ones(n_modes, np.float32)
+    f[n_modes // 2:] = factor
+    return f
+
+
 def run_one(spec: RunSpec, cfg: SweepConfig) -> dict[str, Any]:
     """One closed-loop run; returns its Strehl (short median, long), residual rms and whether it closed."""
-    from engines import Preprocessor, load_engine
-    from rtc.daemon.controller import ModalController
-    from rtc.paths import MODELS_DIR
+    from rtc.offline.loopsim import engine_reconstructor, simulate
     from sim_hw import build_bench, load_sim_config
-    from sim_hw.science import residual_rms_nm
-    from sim_hw.timeline import Timeline
 
     overrides = {"photons": {"magnitude": spec.magnitude},
                  "atmosphere": {"r0_m": spec.r0_m, "wind_scale": spec.wind_scale}}
     bench = build_bench(load_sim_config(cfg.sim, overrides), spec.seed)
-    suffix, modulated = SYSTEMS[spec.system]
-    models = Path(cfg.models_dir) if cfg.models_dir else MODELS_DIR
-    path = models / f"{Path(cfg.sim).stem}_{suffix}"
-    engine = load_engine(path, provider="cpu", **({"threads": 1} if path.suffix == ".onnx" else {}))
-    pre = Preprocessor(engine.metadata.preprocess)
+    engine = load_system(spec.system, cfg.sim, cfg.models_dir)
     n = engine.n_modes
-    ctrl = ModalController(n, gain=spec.gain, leak=cfg.leak, limit=1e4)
-    if spec.ho_factor != 1.0:
-        factors = np.ones(n, np.float32)
-        factors[n // 2:] = spec.ho_factor
-        ctrl.set("gain_factors", factors)
-    ctrl.loop_on()
-    m2c = np.asarray(bench.modes.m2c, np.float32)[:, :n]
-    n_act = bench.dm.n_act
-    tl = Timeline(bench, modulated)
-    x = np.empty(engine.input_shape, np.float32)
-    y = np.empty(n, np.float32)
-    sci = bench.science
-    sci.reset()
-    short, resid, ol_rms = [], [], []
-    diverged = False
-    for k in range(cfg.frames):
-        f = tl.next_frame()
-        pre.run(f.raw, out=x)
-        engine.run(x, out=y)
-        ctrl.update(y)
-        tl.submit((m2c @ ctrl.cmd).reshape(n_act, n_act), f.index)
-        if not np.isfinite(f.residual_rms_nm) or f.residual_rms_nm > 1e4:
-            diverged = True
-            break
-        if k >= cfg.settle:
-            _, s = sci.accumulate(f.residual_opd_nm, with_strehl=k % 10 == 0)
-            resid.append(f.residual_rms_nm)
-            if k % 10 == 0:
-                short.append(s)
-                ol = bench.atmosphere.opd_nm(f.t_center_s)
-                ol_rms.append(residual_rms_nm(ol, bench.mask))
-    long_ = sci.strehl_long if not diverged else 0.0
-    ol_med = float(np.median(ol_rms)) if ol_rms else math.nan
-    res_med = float(np.median(resid)) if resid and not diverged else math.inf
-    return {**asdict(spec), "key": spec.key, "strehl_short_median": float(np.median(short)) if short else 0.0,
-            "strehl_long": float(long_), "resid_rms_nm_median": res_med, "open_loop_rms_nm_median": ol_med,
-            "diverged": diverged, "frames": cfg.frames, "settle": cfg.settle,
-            "closes": bool(not diverged and res_med < ol_med)}
+    res = simulate(bench, SYSTEMS[spec.system][1], engine_reconstructor(engine), n, gain=spec.gain, leak=cfg.leak,
+                   gain_factors=high_order_factors(n, spec.ho_factor), frames=cfg.frames, settle=cfg.settle)
+    return {**asdict(spec), "key": spec.key, **res.summary(), "frames": cfg.frames, "settle": cfg.settle}
 
 
 def _worker(args: tuple[RunSpec, SweepConfig, str]) -> str:

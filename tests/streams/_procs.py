@@ -76,3 +76,16 @@ def pymilk_order_writer_body(name: str, n: int, delay_s: float) -> None:
         md.write = 0
         md.cnt0 += 1
     s.close()
+
+
+def holding_writer_body(name: str, holding, release) -> None:  # noqa: ANN001 - multiprocessing events
+    """Open an existing stream, write one frame (taking it over), then hold ``write == 1`` until ``release``."""
+    from streams import Stream
+
+    s = Stream.open(name)
+    s.write(np.full(8, 2.0, np.float32))
+    with s.writing() as buf:
+        buf[:] = 3.0
+        holding.set()
+        release.wait(30)
+    s.close()

@@ -9,7 +9,8 @@ from pathlib import Path
 
 import pytest
 
-REFERENCE_DIR = Path(__file__).resolve().parents[3] / "shared" / "isio_reference"
+# files written by the ImageStreamIO C library (copied from the project's shared reference material: README.md)
+REFERENCE_DIR = Path(__file__).resolve().parent / "isio_reference"
 _counter = itertools.count()
 
 

@@ -1,4 +1,4 @@
-"""``rtc streams`` subcommands and the ``rtc bench streams`` smoke run."""
+"""``rtc streams`` subcommands."""
 
 from __future__ import annotations
 
@@ -6,9 +6,7 @@ import json
 import multiprocessing as mp
 
 import numpy as np
-import pytest
-
-from streams import Stream, bench, cli
+from streams import Stream, cli
 
 from ._procs import dying_writer_body
 
@@ -69,17 +67,3 @@ def test_rm_purge_and_errors(shm, name, capsys):
     assert cli.main(["show", "nosuch"]) == 1 and "not found" in capsys.readouterr().err
     assert cli.main([]) == 2
     assert cli.main(["--help"]) == 0
-
-
-@pytest.mark.bench
-def test_bench_smoke_writes_one_object_per_case(shm, tmp_path, monkeypatch, capsys):
-    monkeypatch.setattr(bench, "WARMUP", 5)
-    monkeypatch.setattr(bench, "RATES", (("2kHz", 2000.0),))
-    out = tmp_path / "b.json"
-    assert bench.main(["--frames", "30", "--json", str(out)]) == 0
-    rows = json.loads(out.read_text())
-    assert [r["case"] for r in rows] == ["isio 2kHz", "isio-wait 2kHz", "posix_ipc 2kHz"]
-    for r in rows:
-        assert {"median_us", "p99_us", "p999_us", "max_us", "missed_frames", "torn", "frames"} <= set(r)
-        assert r["frames"] == 30 and 0 <= r["missed_frames"] <= 30 and r["median_us"] > 0
-    assert "median us" in capsys.readouterr().out

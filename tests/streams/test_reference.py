@@ -3,11 +3,16 @@
 
 from __future__ import annotations
 
+import hashlib
+import re
+
 import numpy as np
 import pytest
 
 from streams import Stream
 from streams._layout import METADATA_SIZE, Metadata
+
+from .conftest import REFERENCE_DIR
 
 K_WFS = np.arange(64 * 64 * 4)
 K_CAM = np.arange(33 * 17)
@@ -102,3 +107,13 @@ def test_our_file_matches_the_c_file(reference, name, ref):
     idx = np.flatnonzero(np.frombuffer(bytes(keep), np.uint8))
     o, t = np.frombuffer(ours, np.uint8)[idx], np.frombuffer(theirs, np.uint8)[idx]
     assert np.array_equal(o, t), f"first difference at file offset {idx[np.argmax(o != t)]}"
+
+
+def test_repo_copies_are_the_reference_files():
+    # the sums recorded in the copy's README when it was made from shared/isio_reference/
+    sums = dict((f, h) for h, f in re.findall(r"^([0-9a-f]{64})  (\S+\.im\.shm)$",
+                                              (REFERENCE_DIR / "README.md").read_text(), re.M))
+    files = sorted(p.name for p in REFERENCE_DIR.glob("*.im.shm"))
+    assert files == sorted(sums) == sorted(f"{n}.im.shm" for n in EXPECTED)
+    for f in files:
+        assert hashlib.sha256((REFERENCE_DIR / f).read_bytes()).hexdigest() == sums[f], f

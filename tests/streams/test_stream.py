@@ -8,7 +8,14 @@ import time
 import numpy as np
 import pytest
 
-from streams import CLOCK_ISIO, Stream, StreamBusyError, StreamClosedError, StreamReader, now_ns
+from streams import (
+    CLOCK_ISIO,
+    Stream,
+    StreamBusyError,
+    StreamClosedError,
+    StreamReader,
+    now_ns,
+)
 from streams._layout import DATATYPES
 
 

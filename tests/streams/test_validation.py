@@ -151,3 +151,22 @@ def test_file_mode_is_set_without_touching_the_umask(shm, name, umask):
     assert (shm / f"{name}.im.shm").stat().st_mode & 0o777 == 0o660
     assert (shm / f"{name}b.im.shm").stat().st_mode & 0o777 == 0o600
 
+
+
+@pytest.mark.parametrize("shape", [(16,), (4, 4)])
+def test_circular_buffer_type_needs_three_axes_on_create(shm, name, shape):
+    with pytest.raises(StreamValueError, match="temporal circular buffer needs 3 dimensions"):
+        Stream.create(name, shape, np.float32, imagetype=0x1)
+    assert not list(shm.iterdir())
+    # ImageStreamIO's test is on the type bits alone: with another bit (MATH_DATA) it accepts 2-D, and so do we
+    Stream.create(name, shape, np.float32, imagetype=0x3).close()
+    Stream.create(name + "c", (2,) + shape[-1:] * 2, np.float32, imagetype=0x1).close()
+
+
+def test_circular_buffer_type_needs_three_axes_on_open(reference):
+    data = bytearray((reference / "golden_dm.im.shm").read_bytes())  # 2-D
+    struct.pack_into("<Q", data, Metadata.imagetype.offset, 0x1)
+    (reference / "bad.im.shm").write_bytes(bytes(data))
+    with pytest.raises(StreamFormatError, match="temporal circular buffer needs 3 dimensions") as info:
+        Stream.open("bad")
+    assert "bad" in str(info.value) and (reference / "bad.im.shm").read_bytes() == bytes(data)

@@ -1,0 +1,49 @@
+"""Error budget and transfer functions: the integrator theory, the PSD ratio, and terms that add up."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rtc.offline.budget import SEGMENT, error_budget, measured_tf, theory_rtf
+
+
+def test_integrator_theory_rejects_low_and_passes_noise_low():
+    f = np.array([1.0, 10.0, 100.0, 999.0])
+    t = theory_rtf(f, 2000.0, gain=0.4, leak=0.0, delay_frames=1.5)
+    assert t["delay_frames_discrete"] == 2
+    assert t["rtf"][0] < 0.01 and t["rtf"][0] < t["rtf"][1] < t["rtf"][2]   # rejection grows with frequency
+    assert t["ntf"][0] == pytest.approx(1.0, abs=1e-3)                    # noise passes at low frequency
+    assert t["ntf"][-1] < 0.3
+
+
+def test_measured_tf_recovers_a_known_filter():
+    """y = x filtered by a first-order high-pass: the PSD ratio must follow |H| (the estimator has teeth)."""
+    rng = np.random.default_rng(0)
+    x = rng.standard_normal((SEGMENT * 40, 3)).astype(np.float32)
+    y = x.copy()
+    y[1:] -= 0.9 * x[:-1]                                                 # H(z) = 1 - 0.9 z^-1
+    m = measured_tf(y, x, 2000.0)
+    z = np.exp(2j * np.pi * m["f_hz"] / 2000.0)
+    expect = np.abs(1 - 0.9 / z)
+    assert np.allclose(m["tf"][0][1:-1], expect[1:-1], rtol=0.15)
+    assert len(m["groups"]) == 3
+
+
+@pytest.mark.slow
+def test_budget_terms_add_up_to_the_measured_residual(tmp_path_factory, monkeypatch):
+    monkeypatch.setenv("UPWFS_CACHE_DIR", str(tmp_path_factory.getbasetemp() / "upwfs-cache"))
+    from rtc.offline.closed_loop import load_system
+    from sim_hw import build_bench, load_sim_config
+
+    def factory(noiseless):
+        over = {"photons": {"magnitude": 11.0}} | ({"camera": {"model": "noiseless"}} if noiseless else {})
+        return build_bench(load_sim_config("small", over), 1)
+
+    r = error_budget(factory, load_system("linear-unmod", "small"), False, gain=0.3, frames=400, settle=100)
+    assert not r["diverged"]
+    assert r["fitting_nm"] > 20 and r["servo_lag_nm"] > 0 and r["noise_nm"] > 0
+    assert r["total_nm"] == pytest.approx(r["measured_total_nm"], rel=0.1)
+    parts = np.sqrt(r["fitting_nm"] ** 2 + r["servo_lag_nm"] ** 2 + r["aliasing_reconstruction_nm"] ** 2
+                    + r["noise_nm"] ** 2)
+    assert parts == pytest.approx(r["total_nm"], rel=0.05)
