@@ -100,7 +100,43 @@ def _build_parser() -> argparse.ArgumentParser:
     b.add_argument("--settle", type=int, default=500)
     b.add_argument("--models", default="")
     b.add_argument("--out", default="budget")
+    n = sub.add_parser("noise", help="noise propagation of each reconstructor against its working point",
+                       description="Reconstruction noise (nm rms) at a guide-star magnitude for wavefronts of given "
+                       "rms (the residual the loop works at): CNN vs both linear reconstructors.")
+    n.add_argument("--sim", default="small")
+    n.add_argument("--magnitude", type=float, default=11.0)
+    n.add_argument("--rms", type=float, nargs="+", default=[0.0, 20.0, 50.0, 100.0, 150.0])
+    n.add_argument("--draws", type=int, default=6)
+    n.add_argument("--noise-draws", type=int, default=8)
+    n.add_argument("--out", default="noise")
+    n.add_argument("--quiet", action="store_true")
     return p
+
+
+def _noise(args: argparse.Namespace) -> int:
+    from rtc.offline.closed_loop import SYSTEMS, load_system
+    from rtc.offline.datagen import sim_bench
+    from rtc.offline.evaluate import EvalCase, noise_propagation
+
+    if args.draws < 1 or args.noise_draws < 2 or any(r < 0 for r in args.rms):
+        print("rtc eval noise: --draws >= 1, --noise-draws >= 2, --rms >= 0", file=sys.stderr)
+        return 2
+    bench = sim_bench(args.sim, None, 0)
+    names = {"cnn-unmod": "unmod+cnn", "linear-unmod": "unmod+linear", "linear-mod": "mod+linear"}
+    cases = [EvalCase(names[s], load_system(s, args.sim), SYSTEMS[s][1], s) for s in names]
+    res = noise_propagation(bench, cases, rms_nm=tuple(args.rms), magnitude=args.magnitude, n_draws=args.draws,
+                            n_noise=args.noise_draws, progress=not args.quiet)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "noise.json").write_text(json.dumps(res, indent=1))
+    ref = next(r for r in res["cases"] if r["case"] == "unmod+linear")["noise_nm"]
+    print(f"reconstruction noise (nm rms), {args.sim}, magnitude {args.magnitude:g}; ratio to unmod+linear")
+    print(f"{'working point nm':>17} | " + " | ".join(f"{r['case']:>20}" for r in res["cases"]))
+    for i, rms in enumerate(res["working_point_rms_nm"]):
+        cells = [f"{r['noise_nm'][i]:8.2f} ({r['noise_nm'][i] / max(ref[i], 1e-9):4.2f}x)" for r in res["cases"]]
+        print(f"{rms:17.1f} | " + " | ".join(f"{c:>20}" for c in cells))
+    print(f"wrote {out / 'noise.json'}")
+    return 0
 
 
 def _budget(args: argparse.Namespace) -> int:
@@ -275,6 +311,8 @@ def main(argv: list[str] | None = None) -> int:
         return _closed_loop(args)
     if args.what == "budget":
         return _budget(args)
+    if args.what == "noise":
+        return _noise(args)
     return 2
 
 

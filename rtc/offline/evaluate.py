@@ -23,7 +23,8 @@ from rtc.offline.errors import DatagenError
 from rtc.offline.progress import Progress
 from rtc.offline.screens import out_of_band_residual, power_law_coefficients
 
-__all__ = ["KOLMOGOROV", "DynamicRangeConfig", "EvalCase", "dynamic_range", "plot_dynamic_range", "summary_table"]
+__all__ = ["KOLMOGOROV", "DynamicRangeConfig", "EvalCase", "dynamic_range", "noise_propagation", "plot_dynamic_range",
+           "summary_table"]
 
 KOLMOGOROV = -11.0 / 3.0
 """PSD index of Kolmogorov turbulence (phase PSD ~ k^-11/3)."""
@@ -222,3 +223,47 @@ def plot_dynamic_range(result: dict[str, Any], path: Any) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def noise_propagation(bench: Any, cases: list[EvalCase], *, rms_nm: tuple[float, ...] = (0.0, 20.0, 50.0, 100.0),
+                      magnitude: float = 11.0, n_draws: int = 6, n_noise: int = 8, psd_index: float = -2.0,
+                      seed: int = 4321, progress: bool = True) -> dict[str, Any]:
+    """Noise in the reconstruction (nm rms) at each working point: the residual the loop sits on (``rms_nm``).
+
+    For each draw the engine's noiseless estimate is the reference; ``n_noise`` camera-noise realisations at
+    ``magnitude`` give the spread ``sqrt(mean ||a_noisy - a_noiseless||^2)``. A linear reconstructor propagates
+    the same noise at every working point; a CNN's gain, hence its noise, can change with the residual.
+    """
+    from engines.preprocess import Preprocessor
+    from rtc.offline.datagen import SampleDrawer
+    from rtc.offline.sensing import SimSensor
+
+    sensors = {m: SimSensor(bench, m) for m in {c.modulated for c in cases}}
+    drawer = SampleDrawer(next(iter(sensors.values())))
+    pres = {c.name: Preprocessor(c.engine.metadata.preprocess) for c in cases}
+    x = np.empty((n_noise + 1, *drawer.sensor.input_shape), np.float32)
+    noise = np.zeros((len(cases), len(rms_nm)))
+    bar = Progress(len(rms_nm) * n_draws * len(sensors), "noise propagation", "draws", enabled=progress)
+    for i, rms in enumerate(rms_nm):
+        for j in range(n_draws):
+            rng = np.random.default_rng([seed, i, j])
+            a = (power_law_coefficients(rng, drawer.freqs_cpp, np.array([max(rms, 1e-3)]),
+                                        np.array([psd_index]))[0] * (rms > 0)).astype(np.float32)
+            for modulated, sensor in sensors.items():
+                raws = [sensor.raw_frame(a, math.nan, rng)]
+                raws += [sensor.raw_frame(a, magnitude, np.random.default_rng([seed, i, j, k + 1]))
+                         for k in range(n_noise)]
+                bar.update(1)
+                for ic, c in enumerate(cases):
+                    if c.modulated != modulated:
+                        continue
+                    for k, raw in enumerate(raws):
+                        pres[c.name].run(raw, out=x[k])
+                    est = _engine_batch(c.engine, x).astype(np.float64)
+                    noise[ic, i] += np.mean(np.sum((est[1:] - est[0]) ** 2, axis=1)) / n_draws
+    bar.close()
+    rows = [{"case": c.name, "sensor": "modulated" if c.modulated else "unmodulated",
+             "noise_nm": np.sqrt(noise[ic]).round(2).tolist()} for ic, c in enumerate(cases)]
+    return {"metric": "sqrt(mean ||a_noisy - a_noiseless||^2), nm", "working_point_rms_nm": list(rms_nm),
+            "magnitude": magnitude, "n_draws": n_draws, "n_noise": n_noise, "psd_index": psd_index, "seed": seed,
+            "cases": rows}

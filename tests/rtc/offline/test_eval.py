@@ -85,3 +85,18 @@ def test_kolmogorov_is_accepted_by_the_cli():
     from rtc.offline.evaluate import KOLMOGOROV
 
     assert _psd_index("kolmogorov") == KOLMOGOROV and _psd_index("-2.5") == -2.5
+
+
+def test_noise_propagation_of_a_linear_reconstructor_does_not_depend_on_the_working_point(tmp_path):
+    from rtc.offline.evaluate import noise_propagation
+
+    bench = FakeBench()
+    path = save_calibration(tmp_path / "u.npz", calibrate(SimBackend(bench, False), progress=False),
+                            basis_id="fake-12")
+    cases = [EvalCase("unmod+linear", load_engine(path), False, str(path))]
+    res = noise_propagation(bench, cases, rms_nm=(0.0, 10.0), magnitude=8.0, n_draws=3, n_noise=6, progress=False)
+    noise = res["cases"][0]["noise_nm"]
+    assert all(v > 0 for v in noise)
+    assert noise[1] == pytest.approx(noise[0], rel=0.5)  # same noise statistics, different draws
+    bright = noise_propagation(bench, cases, rms_nm=(0.0,), magnitude=2.0, n_draws=3, n_noise=6, progress=False)
+    assert bright["cases"][0]["noise_nm"][0] < noise[0]  # more photons, less noise
