@@ -109,10 +109,13 @@ class ScienceCamera:
         c, h = self.m // 2, self.image_px // 2
         return f[c - h:c - h + self.image_px, c - h:c - h + self.image_px]
 
-    @staticmethod
-    def _peak_pixel(full: np.ndarray, m: int) -> tuple[float, float]:
-        iy, ix = np.unravel_index(int(np.argmax(full)), full.shape)
-        return (iy - m if iy > m // 2 else iy), (ix - m if ix > m // 2 else ix)
+    def _peak_pixel(self, full: np.ndarray, m: int) -> tuple[float, float]:
+        """Brightest sample inside the camera's field (the cut-out): a PSF pushed out of the field is lost, as on
+        the real camera, and the periodic FFT image never wraps a far-off PSF back onto the axis."""
+        cut = self._cutout(full)
+        iy, ix = np.unravel_index(int(np.argmax(cut)), cut.shape)
+        h = self.image_px // 2
+        return float(iy - h), float(ix - h)
 
     def psf(self, opd_nm: np.ndarray) -> np.ndarray:
         """PSF (image_px, image_px) float32 normalised so the unaberrated peak is 1, optical axis at the centre."""

@@ -99,3 +99,10 @@ def test_long_exposure_strehl_is_the_peak_of_the_mean_psf(science):
     assert science.long_exposure.shape == (48, 48)
     science.reset()
     assert science.strehl_long == 0.0
+
+
+def test_a_psf_pushed_out_of_the_field_is_lost(science):
+    """48-px field at 2 px per lambda/D = +-12 lambda/D: a 16 lambda/D tilt (within the 40-px pupil's sampling
+    limit of 20) leaves only the far halo in the field."""
+    assert science.strehl(_tilt(16.0)) < 0.05
+    assert science.strehl(_tilt(5.0)) == pytest.approx(1.0, abs=1e-4)
