@@ -2,19 +2,24 @@
 
 Layout (lowest first):
 
-- ``errors``      RecordError > SessionFormatError, ChunkError (Truncated, Corrupt), ReplayError
+- ``errors``      RecordError > SessionFormatError, ChunkError (Truncated, Corrupt), ReplayError, RecordWriteError
 - ``clock``       the streams' CLOCK_ISIO, and the sleep-then-spin scheduler of the replayer
 - ``chunks``      npy chunk files of per-frame records (cnt0, cnt1, atime, writetime, recv, trigger, missed, data)
-- ``manifest``    ``manifest.json``: streams, chunks with CRC-32, drop counters; rewritten atomically
+- ``manifest``    ``manifest.json``: streams, chunks with CRC-32, drop / not-written counters, errors, the daemon
+                  snapshot; rewritten atomically; chunk paths confined to the session directory
 - ``session``     read a session back (chunks, events, ``rtc record info`` summary)
 - ``events``      ``events.jsonl``: control changes from the daemon's ZeroMQ telemetry
 - ``recorder``    reader thread + preallocated ring + writer thread per stream (``rtc record``)
 - ``replay``      recorded / rate / lockstep / fast replay into streams (``rtc replay``)
 - ``check``       HIL regression: replayed outputs vs recorded outputs, PASS/FAIL report
+- ``state``       the daemon's recorded state and the plan that puts a live daemon into it before a check
+- ``progress``    progress lines that work on a terminal and in a pipe
 - ``xrif``        import MagAO-X streamwriter xrif archives into a session (optional ``fixr``)
-- ``cli``, ``replay_cli``, ``bench``: command lines (``rtc record``, ``rtc replay``, ``rtc bench record``)
+- ``aot``         export to / import from ESO's AOT telemetry FITS format (optional ``aotpy``)
+- command lines: ``rtc.cli.record`` (``rtc record``, ``info``, ``export``, ``import-*``), ``rtc.cli.replay``
 
-Importing this package imports neither streams, ZeroMQ nor fixr; the recorder and replayer do when they start.
+Importing this package imports neither streams, ZeroMQ, fixr nor aotpy; the recorder and replayer do when they
+start.
 """
 
 from rtc.record.check import CheckReport, compare_outputs, pair_outputs
@@ -24,6 +29,7 @@ from rtc.record.errors import (
                                ChunkError,
                                ChunkTruncatedError,
                                RecordError,
+                               RecordWriteError,
                                ReplayError,
                                SessionFormatError,
 )
@@ -53,6 +59,7 @@ __all__ = [
     "Manifest",
     "OutputCapture",
     "RecordError",
+    "RecordWriteError",
     "Recorder",
     "RecorderConfig",
     "ReplayError",

@@ -10,6 +10,14 @@ Per element of the output (a mode of ``aol0_modeval``, an actuator of ``dm00disp
 largest and the RMS deviation, and overall figures. A deterministic CPU engine must reproduce the recording
 bit for bit (``tolerance = 0``, the default); FP16 or GPU engines are judged against a stated tolerance,
 ``|deviation| <= tolerance + rtol * rms(recorded)``.
+
+Recorded outputs that the recorder caught up from a stream's circular buffer carry no trigger (ImageStreamIO's
+buffer keeps counters and times only); they carry the input frame's ``atime``, which the daemon propagates, so
+:func:`fill_triggers` finds their input frame by acquisition time.
+
+A verdict is only about the engine when the daemon ran in the recorded state (``state="prepared"``: same
+parameters, loop state, zeroed integrator, see :mod:`rtc.record.state`); otherwise a FAIL says so instead of
+pointing at FP16 numerics.
 """
 
 from __future__ import annotations
@@ -20,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["CheckReport", "compare_outputs", "pair_outputs"]
+__all__ = ["CheckReport", "compare_outputs", "pair_outputs", "fill_triggers"]
 
 
 @dataclass(frozen=True)
@@ -130,9 +138,40 @@ def pair_outputs(rec_trigger: np.ndarray, cap_trigger: np.ndarray, link: dict[in
     return np.asarray(cap_i, int), np.asarray(rec_j, int), missing, unmatched, "trigger"
 
 
+def fill_triggers(rec_trigger: np.ndarray, rec_atime: np.ndarray, input_cnt0: np.ndarray,
+                  input_atime: np.ndarray) -> tuple[np.ndarray, int]:
+    """Recorded output triggers with the unstamped ones (0) found from their ``atime`` among the inputs'.
+
+    Returns the filled copy and how many were filled. An ``atime`` that matches no input, or several, stays 0.
+    """
+    out = np.array(rec_trigger, dtype=np.uint64, copy=True)
+    todo = np.flatnonzero(out == 0)
+    if not len(todo) or not len(input_cnt0):
+        return out, 0
+    at = np.asarray(input_atime, np.int64)
+    order = np.argsort(at, kind="stable")
+    at_sorted = at[order]
+    want = np.asarray(rec_atime, np.int64)[todo]
+    lo = np.searchsorted(at_sorted, want, side="left")
+    hi = np.searchsorted(at_sorted, want, side="right")
+    unique = hi - lo == 1
+    out[todo[unique]] = np.asarray(input_cnt0, np.uint64)[order[lo[unique]]]
+    return out, int(unique.sum())
+
+
+_STATE_HINTS = {
+    "prepared": "with the daemon in the recorded state, so the engine or its numerics differ; give "
+                "--tolerance/--rtol for an FP16 or GPU engine",
+    "assumed": "the daemon's parameters were set, but the session has no snapshot of its integrator at the "
+               "start (assumed zero): a recording that did not start from a fresh daemon differs for that reason",
+    "unprepared": "the daemon's state was NOT set to the recorded one (--control none): another integrator "
+                  "state, gain or loop state gives other outputs, so this says nothing about the engine yet",
+}
+
+
 def compare_outputs(stream: str, recorded: np.ndarray, rec_trigger: np.ndarray, captured: np.ndarray,
                     cap_trigger: np.ndarray, link: dict[int, int], *, tolerance: float = 0.0, rtol: float = 0.0,
-                    method: str = "auto", allow_missing: bool = False) -> CheckReport:
+                    method: str = "auto", allow_missing: bool = False, state: str = "prepared") -> CheckReport:
     """Compare captured daemon outputs with the recorded ones and give a verdict.
 
     Parameters
@@ -155,6 +194,8 @@ def compare_outputs(stream: str, recorded: np.ndarray, rec_trigger: np.ndarray, 
         Pairing (see :func:`pair_outputs`).
     allow_missing : bool
         Pass even if some replayed inputs have no captured output (non-lockstep replays may skip frames).
+    state : {"prepared", "assumed", "unprepared"}
+        Whether the daemon was put into the recorded state (chooses the hint of a failure).
     """
     ci, rj, missing, unmatched, used = pair_outputs(rec_trigger, cap_trigger, link, method)
     n_el = int(np.prod(recorded.shape[1:])) if recorded.ndim > 1 else 1
@@ -177,9 +218,11 @@ def compare_outputs(stream: str, recorded: np.ndarray, rec_trigger: np.ndarray, 
     if not np.isfinite(dev).all():
         reason = "non-finite outputs differ"  # NaN on one side only (byte-equal NaNs count as exact)
     elif limit == 0 and not bit_exact:
-        reason = f"not bit-exact (max |dev| {max_abs:.3g}); give --tolerance/--rtol for FP16 or GPU engines"
+        reason = f"not bit-exact (max |dev| {max_abs:.3g}) {_STATE_HINTS.get(state, _STATE_HINTS['prepared'])}"
     elif limit > 0 and max_abs > limit:
         reason = f"max |dev| {max_abs:.3g} > tolerance {limit:.3g}"
+        if state != "prepared":
+            reason += f"; {_STATE_HINTS[state]}"
     if bit_exact:
         reason = ""
     if not reason and missing and not allow_missing:

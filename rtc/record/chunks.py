@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rtc.record.errors import ChunkCorruptError, ChunkTruncatedError
+from rtc.record.errors import ChunkCorruptError, ChunkTruncatedError, RecordWriteError
 
 __all__ = ["META_FIELDS", "record_dtype", "ChunkInfo", "ChunkWriter", "read_chunk", "scan_chunk"]
 
@@ -133,23 +133,69 @@ class ChunkWriter:
         self._crc = 0
         self._first: np.void | None = None
         self._last: np.void | None = None
-        self._f = open(self.path, "wb", buffering=0)  # we write big batches ourselves; no extra copy
-        self._f.write(_header_bytes(dtype, 0))
+        self._header = _header_bytes(dtype, 0)
+        try:
+            self._f = open(self.path, "wb", buffering=0)  # we write big batches ourselves; no extra copy
+        except OSError as exc:
+            raise RecordWriteError(f"chunk {rel_name}: cannot create ({exc.strerror})", 0, exc.errno) from None
+        try:
+            self._write_all(memoryview(self._header))
+        except OSError as exc:
+            self._f.close()
+            self.path.unlink(missing_ok=True)  # no header-less file left behind
+            raise RecordWriteError(f"chunk {rel_name}: cannot write its header ({exc.strerror})", 0,
+                                   exc.errno) from None
+
+    def _write_all(self, mv: memoryview) -> int:
+        """Write every byte of ``mv`` (a raw file may take only part of it, e.g. just before the disk is full)."""
+        done = 0
+        try:
+            while done < mv.nbytes:
+                n = self._f.write(mv[done:])
+                done += n or 0
+        except OSError as exc:
+            exc.bytes_done = done  # how far it got, for the caller's accounting
+            raise
+        return done
 
     def append(self, records: np.ndarray) -> None:
-        """Write a contiguous batch of records (``records.dtype == self.dtype``)."""
+        """Write a contiguous batch of records (``records.dtype == self.dtype``).
+
+        Raises
+        ------
+        RecordWriteError
+            The file system refused the bytes (disk full, I/O error). The records that reached the file whole
+            stay in the chunk (counted and in its CRC); a partial record is cut off again, so the chunk stays
+            valid. ``written`` says how many of the batch were kept.
+        """
         if records.dtype != self.dtype or not records.flags.c_contiguous:
             raise ValueError(f"chunk {self.rel_name}: records must be contiguous {self.dtype}")
         if len(records) == 0:
             return
         mv = memoryview(records).cast("B")
-        self._f.write(mv)
-        self._crc = zlib.crc32(mv, self._crc)
+        try:
+            self._write_all(mv)
+        except OSError as exc:
+            whole = getattr(exc, "bytes_done", 0) // self.dtype.itemsize
+            self._account(records[:whole])
+            try:  # drop the partial record: the file ends on a record boundary again
+                os.ftruncate(self._f.fileno(), len(self._header) + self.nbytes)
+                self._f.seek(len(self._header) + self.nbytes)
+            except OSError:
+                pass  # the reader keeps whole records only, whatever the size
+            raise RecordWriteError(f"chunk {self.rel_name}: write failed ({exc.strerror}); kept {whole} of "
+                                   f"{len(records)} frames of the batch", whole, exc.errno) from None
+        self._account(records)
+
+    def _account(self, records: np.ndarray) -> None:
+        if len(records) == 0:
+            return
+        self._crc = zlib.crc32(memoryview(records).cast("B"), self._crc)
         if self._first is None:
             self._first = records[0][["cnt0", "atime_ns"]].copy()
         self._last = records[-1][["cnt0", "atime_ns"]].copy()
         self.n_frames += len(records)
-        self.nbytes += mv.nbytes
+        self.nbytes += records.nbytes
 
     def info(self, closed: bool = True) -> ChunkInfo:
         """The chunk's manifest entry; ``closed=False`` gives the entry of a chunk still being written."""
@@ -166,12 +212,24 @@ class ChunkWriter:
         )
 
     def close(self) -> ChunkInfo:
-        """Rewrite the header with the final frame count, close the file and return its entry."""
+        """Rewrite the header with the final frame count, close the file and return its entry.
+
+        If the header cannot be rewritten (I/O error), the entry is that of an unclosed chunk (``crc32 == -1``):
+        its whole records are still recovered from the file size.
+        """
+        closed = True
         if not self._f.closed:
-            self._f.seek(0)
-            self._f.write(_header_bytes(self.dtype, self.n_frames))
-            self._f.close()
-        return self.info(closed=True)
+            try:
+                self._f.seek(0)
+                self._write_all(memoryview(_header_bytes(self.dtype, self.n_frames)))
+            except OSError:
+                closed = False
+            finally:
+                try:
+                    self._f.close()
+                except OSError:
+                    closed = False
+        return self.info(closed=closed)
 
 
 def _read_header(path: Path) -> tuple[np.dtype, int, int]:

@@ -16,6 +16,7 @@ __all__ = [
     "ChunkTruncatedError",
     "ChunkCorruptError",
     "ReplayError",
+    "RecordWriteError",
 ]
 
 
@@ -42,6 +43,16 @@ class ChunkTruncatedError(ChunkError):
 
 class ChunkCorruptError(ChunkError):
     """A chunk file's bytes do not match the checksum in the manifest, or its header is not a chunk header."""
+
+
+class RecordWriteError(RecordError):
+    """Writing the session failed (disk full, I/O error). ``written`` counts the records of the failed batch that
+    did reach the file whole; the recorder ends the session with what was lost in the manifest."""
+
+    def __init__(self, message: str, written: int = 0, errno: int | None = None) -> None:
+        super().__init__(message)
+        self.written = written
+        self.errno = errno
 
 
 class ReplayError(RecordError):

@@ -58,6 +58,9 @@ def decode_payload(payload: bytes) -> Any:
 class EventLog:
     """Append-only ``events.jsonl``; thread-safe, flushed per line so a crash loses at most one line.
 
+    A write error (disk full) never raises: the event is counted in :attr:`lost` and :attr:`error` keeps the
+    first message, for the manifest.
+
     Parameters
     ----------
     path : Path
@@ -67,6 +70,8 @@ class EventLog:
     def __init__(self, path: Path) -> None:
         self.path = Path(path)
         self.count = 0
+        self.lost = 0
+        self.error = ""
         self._lock = threading.Lock()
         self._f = open(self.path, "a", encoding="utf-8")
 
@@ -77,13 +82,25 @@ class EventLog:
         with self._lock:
             if self._f.closed:
                 return
-            self._f.write(line + "\n")
-            self._f.flush()
+            if self.error:  # after a write error: counted, not written (a retried flush would fail again)
+                self.lost += 1
+                return
+            try:
+                self._f.write(line + "\n")
+                self._f.flush()
+            except OSError as exc:
+                self.lost += 1
+                self.error = f"{self.path.name}: {exc.strerror}"
+                log.error("event log: %s; further events are counted, not written", exc)
+                return
             self.count += 1
 
     def close(self) -> None:
         with self._lock:
-            self._f.close()
+            try:
+                self._f.close()
+            except OSError:  # the unflushed tail of a failed write: already counted in `lost`
+                pass
 
 
 class EventTap:

@@ -169,6 +169,20 @@ class OutputCapture:
             if tc == 0 or tc >= trigger_cnt0:
                 return True
 
+    def drain(self) -> int:
+        """Consume, without keeping, what the output already holds (the DM post of a ``zero`` request made
+        before or during the replay), so lockstep waits only on outputs of replayed frames; returns the count."""
+        from streams import WouldBlock
+
+        scratch = np.empty(self.data.shape[1:], self.data.dtype)
+        n = 0
+        while True:
+            try:
+                self.reader.read_nowait(out=scratch)
+            except WouldBlock:
+                return n
+            n += 1
+
     def start(self) -> None:
         """Capture in a background thread (non-lockstep replays)."""
         def run() -> None:
@@ -245,13 +259,17 @@ class Replayer:
         replay from the memory-mapped chunks.
     progress : callable, optional
         Called as ``progress(frames_done, frames_total)`` about 4 times a second.
+    before_frame : callable, optional
+        Called as ``before_frame(k)`` before the ``k``-th frame (0-based) of the first replayed stream is written,
+        first pass only (the HIL check re-applies recorded control changes there).
     """
 
     def __init__(self, session: Session, streams: dict[str, str], timing: Timing, *, loops: int = 1,
                  lockstep: OutputCapture | None = None, lockstep_timeout_s: float = 2.0,
                  fresh_atime: bool = False, on_error: str = "raise", replace: bool = False,
                  preload: bool | str = "auto",
-                 progress: Callable[[int, int], None] | None = None) -> None:
+                 progress: Callable[[int, int], None] | None = None,
+                 before_frame: Callable[[int], None] | None = None) -> None:
         if timing.kind == "lockstep" and lockstep is None:
             raise ReplayError("lockstep timing needs the daemon's output stream: pass --lockstep-on STREAM "
                               "(or --check STREAM)")
@@ -260,6 +278,7 @@ class Replayer:
         self.session, self.timing, self.loops = session, timing, loops
         self.capture, self.lockstep_timeout_s = lockstep, lockstep_timeout_s
         self.fresh_atime, self.progress, self.replace = fresh_atime, progress, replace
+        self.before_frame = before_frame
         self._stop = threading.Event()
         self.names = list(streams)
         self.out_names = [streams[n] for n in self.names]
@@ -318,6 +337,7 @@ class Replayer:
         write_ns = np.zeros(min(n * max(self.loops, 1), 100_000), np.int64)
         link: dict[str, dict[int, int]] = {o: {} for o in self.out_names}
         timeouts = done = loop = 0
+        first_stream = 0  # frames of stream 0 written in the first pass
         t0 = now_ns() + 2_000_000  # first deadline 2 ms ahead: sleeping into it is on schedule
         first = last = 0
         next_progress = time.monotonic() + 0.25
@@ -334,6 +354,9 @@ class Replayer:
                         deadline = t0 + (loop * n + k) * period_ns
                     else:
                         deadline = 0
+                    if self.before_frame is not None and loop == 0 and s == 0:
+                        self.before_frame(first_stream)
+                        first_stream += 1
                     if deadline:
                         sleep_until_ns(deadline)
                     t_start = now_ns()

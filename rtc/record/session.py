@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from rtc.record.chunks import ChunkInfo, read_chunk, record_dtype
-from rtc.record.errors import ChunkError, SessionFormatError
+from rtc.record.errors import ChunkCorruptError, ChunkError, SessionFormatError
 from rtc.record.manifest import EVENTS_NAME, Manifest, StreamEntry
 
 __all__ = ["Session", "StreamSummary", "summarize_stream"]
@@ -130,12 +130,24 @@ class Session:
             raise ValueError(f"on_error must be 'raise' or 'skip', got {on_error!r}")
         for info in self.entry(name).chunks:
             try:
-                yield info, read_chunk(self.directory / info.file, info, verify=verify)
+                yield info, read_chunk(self.chunk_path(info), info, verify=verify)
             except ChunkError as exc:
                 if on_error == "raise":
                     raise
                 log.warning("%s", exc)
                 self.errors.append(exc)
+
+    def chunk_path(self, info: ChunkInfo) -> Path:
+        """The file of a chunk; ``ChunkCorruptError`` if it resolves outside the session (a symlink out).
+
+        The manifest already refuses absolute and ``..`` names (:func:`~rtc.record.manifest.check_chunk_path`).
+        """
+        path = self.directory / info.file
+        root = self.directory.resolve()
+        if not path.resolve().is_relative_to(root):
+            raise ChunkCorruptError(f"chunk {path}: resolves to {path.resolve()}, outside the session directory; "
+                                    f"refused", path)
+        return path
 
     def read(self, name: str, *, verify: bool = True, on_error: str = "raise") -> np.ndarray:
         """All readable records of ``name`` as one structured array in memory (``["data"]`` is the cube)."""

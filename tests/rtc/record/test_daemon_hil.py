@@ -50,7 +50,11 @@ def test_lockstep_replay_through_the_daemon_reproduces_the_recorded_dm_commands(
 
     _start_daemon(procs, path, cam)  # a fresh daemon, same config: same initial state
     report = tmp_path / "report.json"
-    rc = replay_cli.main([str(tmp_path / "sess"), "--stream", cam.name, "--check", dm01, "--report", str(report)])
+    import tomllib
+
+    control = tomllib.loads(path.read_text())["control"]["endpoint"]
+    rc = replay_cli.main([str(tmp_path / "sess"), "--stream", cam.name, "--check", dm01, "--report", str(report),
+                          "--control", control])
     out = capsys.readouterr().out
     assert rc == 0, out
     d = json.loads(report.read_text())

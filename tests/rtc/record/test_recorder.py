@@ -121,7 +121,7 @@ def test_killed_recorder_process_leaves_a_readable_session(shm, uid, tmp_path, r
     assert np.all(np.diff(got["cnt0"].astype(np.int64)) >= 1)
     for r in got[[0, len(got) // 2, -1]]:
         assert r["data"].tobytes() == _frame(int(r["cnt0"]) - 1, (4, 8, 8)).tobytes()
-    assert cli.main(["info", str(out)]) == 0
+    assert cli.main(["info", str(out)]) == 1  # readable, but not a complete session
     s.close()
 
 

@@ -114,7 +114,9 @@ def test_recorded_timing_is_reproduced_into_a_recorder_process(shm, uid, tmp_pat
     assert np.array_equal(b["atime_ns"], np.asarray(atimes)[orig])
     # the schedule: write times spaced like the recorded acquisition times (median over frames, robust to load)
     spacing = np.diff(b["writetime_ns"].astype(np.int64)) - np.diff(b["atime_ns"].astype(np.int64))
-    assert np.median(np.abs(spacing)) < 1_000_000, "recorded timing not reproduced even to 1 ms"
+    # (2.5 ms: half the shortest recorded gap, so a flat-out or fixed-rate replay fails it, while a loaded 2-core
+    # machine, whose sleeping replayer wakes ~1.3 ms late at load 12, passes)
+    assert np.median(np.abs(spacing)) < 2_500_000, "recorded timing not reproduced even to 2.5 ms"
     assert result.duration_s == pytest.approx(sum(gaps[:-1]) / 1e9, rel=0.2)
     assert 0 <= result.error_median_us <= result.error_p99_us <= result.error_max_us
     src.close()
@@ -204,10 +206,12 @@ def test_hil_check_cli_fails_a_different_daemon_and_writes_the_report(shm, uid, 
     daemon = echo(cam.name, out_name, 0.8)  # a "new engine" that differs
     _attached(cam, daemon)
     report = tmp_path / "report.json"
-    rc = replay_cli.main([str(tmp_path / "sess"), "--check", out_name, "--report", str(report)])
+    rc = replay_cli.main([str(tmp_path / "sess"), "--check", out_name, "--report", str(report),
+                          "--control", "none"])  # the echo daemon has no control plane
     text = capsys.readouterr().out
     assert rc == 1, text
     assert "FAIL" in text and "not bit-exact" in text
+    assert "NOT set to the recorded one" in text and "FP16" not in text  # the hint blames the unset state
     d = json.loads(report.read_text())
     assert d["verdict"] == "FAIL" and d["compared"] == 25 and d["missing"] == 0
     assert len(d["per_element_max"]) == SHAPE[0] and d["per_element_max"][0] > 0
@@ -216,11 +220,36 @@ def test_hil_check_cli_fails_a_different_daemon_and_writes_the_report(shm, uid, 
     daemon.terminate()
     daemon.wait(5)
     _attached(cam, echo(cam.name, out_name, 0.8))
-    rc = replay_cli.main([str(tmp_path / "sess"), "--check", out_name, "--tolerance", str(1.01 * d["max_abs"])])
+    rc = replay_cli.main([str(tmp_path / "sess"), "--check", out_name, "--tolerance", str(1.01 * d["max_abs"]),
+                          "--control", "none"])
     text = capsys.readouterr().out
     assert rc == 0, text
     assert "PASS" in text and "bit-exact no" in text
     cam.close()
+
+
+def test_check_refuses_when_the_daemon_cannot_be_reached_to_set_its_state(shm, uid, tmp_path, capsys):
+    cam = Stream.create(f"{uid}c", SHAPE, np.float32)
+    _record_in_lockstep(cam, _frames(3), tmp_path / "sess")
+    out = Stream.create(f"{uid}o", (4,), np.float32)
+    rc = replay_cli.main([str(tmp_path / "sess"), "--check", cam.name, "--check-against", cam.name,
+                          "--lockstep-on", out.name, "--control", f"ipc://{tmp_path}/nobody.ctl"])
+    err = capsys.readouterr().err
+    assert rc == 1
+    assert "cannot reach the daemon's control endpoint" in err and "--control none" in err
+    out.close()
+    cam.close()
+
+
+def test_outputs_caught_up_from_a_circular_buffer_find_their_input_by_atime():
+    from rtc.record.check import fill_triggers
+
+    rec_trig = np.array([11, 0, 0, 14, 0], np.uint64)  # outputs 2, 3, 5 came from the buffer: no trigger
+    rec_atime = np.array([100, 200, 300, 400, 999], np.int64)
+    in_cnt0 = np.array([11, 12, 13, 14], np.uint64)
+    in_atime = np.array([100, 200, 300, 400], np.int64)
+    filled, n = fill_triggers(rec_trig, rec_atime, in_cnt0, in_atime)
+    assert filled.tolist() == [11, 12, 13, 14, 0] and n == 2  # an atime of no input stays unpaired
 
 
 def test_replay_refuses_to_replace_a_live_stream_of_another_shape(shm, uid, tmp_path):
@@ -260,3 +289,16 @@ def test_replay_from_memory_mapped_chunks_matches_preloaded(shm, uid, tmp_path):
     r = mapped.run()
     assert r.frames == 30 and np.array_equal(Stream.open(f"{uid}m").array, frames[-1])
     src.close()
+
+
+def test_capture_drain_drops_posts_made_by_a_control_request(shm, uid):
+    out = Stream.create(f"{uid}dm", (4,), np.float32)
+    capture = OutputCapture(out.name, capacity=8)
+    out.write(np.zeros(4, np.float32))  # a `zero` request's DM post: no trigger
+    assert capture.drain() == 1 and capture.drain() == 0
+    out.write(np.ones(4, np.float32), trigger=(1, 7, 0, 0))  # the output of replayed frame cnt0 7
+    assert capture.wait_for(7, timeout=2.0)
+    data, _, trig = capture.frames()
+    assert trig.tolist() == [7] and data[0].tolist() == [1.0] * 4  # the unstamped post did not stand in for it
+    capture.stop()
+    out.close()
