@@ -5,7 +5,7 @@ Layout (runtime path; nothing here imports torch or onnx, and importing does not
 - ``errors``         EngineError and its subclasses
 - ``preprocess``     PreprocessParams, Preprocessor (raw frame -> (4, P, P) float32)
 - ``metadata``       ModelMetadata (inside .onnx metadata_props / .npz JSON)
-- ``engine``         Engine protocol, load_engine
+- ``engine``         Engine protocol, load_engine, add_reference_outputs
 - ``onnx_engine``    OnnxEngine (TensorRT -> CUDA -> CPU, IO binding, measured precision)
 - ``linear_engine``  LinearEngine, save_linear
 - ``conformance``    check_engine(maker)
@@ -18,7 +18,7 @@ Layout (runtime path; nothing here imports torch or onnx, and importing does not
 from __future__ import annotations
 
 from engines.conformance import check_engine
-from engines.engine import Engine, load_engine
+from engines.engine import Engine, add_reference_outputs, load_engine
 from engines.errors import (
     EngineError,
     InputShapeError,
@@ -28,7 +28,7 @@ from engines.errors import (
     ProviderError,
 )
 from engines.linear_engine import LinearEngine, save_linear
-from engines.metadata import ModelMetadata
+from engines.metadata import ModelMetadata, ReferenceOutputs
 from engines.preprocess import Preprocessor, PreprocessParams, normalise_reference
 
 __all__ = [
@@ -44,6 +44,8 @@ __all__ = [
     "PreprocessParams",
     "Preprocessor",
     "ProviderError",
+    "ReferenceOutputs",
+    "add_reference_outputs",
     "check_engine",
     "load_engine",
     "normalise_reference",

@@ -12,10 +12,15 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from engines.errors import ModelFileError
-from engines.metadata import ModelMetadata
+from engines.errors import MetadataError, ModelFileError
+from engines.metadata import (
+    ModelMetadata,
+    ReferenceOutputs,
+    default_reference_inputs,
+    reference_rtol,
+)
 
-__all__ = ["Engine", "load_engine"]
+__all__ = ["Engine", "load_engine", "add_reference_outputs"]
 
 
 @runtime_checkable
@@ -96,3 +101,71 @@ def load_engine(path: str | Path, provider: str = "auto", precision: str = "auto
     if path.suffix == ".npz":
         return LinearEngine(path, **options)
     raise ModelFileError(f"{path}: unknown model type {path.suffix!r}; expected .onnx (CNN) or .npz (linear)")
+
+
+def add_reference_outputs(path: str | Path, x: np.ndarray | None = None, *, sensor: str | None = None) -> list[Path]:
+    """Store reference inputs/outputs (and optionally the sensor) in existing model files, in place.
+
+    The outputs are what the file computes for ``x`` on the CPU (ONNX Runtime's CPU provider, one thread, or
+    numpy), the runtime the daemon compares against at startup and at every swap
+    (:mod:`rtc.daemon.model_check`). Files are rewritten atomically (a temporary file renamed over the name).
+
+    Parameters
+    ----------
+    path : str or Path
+        A ``.onnx`` or ``.npz`` model, or an export directory (every ``model_*.onnx`` in it).
+    x : (N, 4, P, P) float32, optional
+        Reference inputs: preprocessed frames, real ones preferably; default
+        :func:`~engines.metadata.default_reference_inputs`.
+    sensor : {"unmodulated", "modulated"}, optional
+        Also declare the sensor the model reconstructs (``metadata.extra["sensor"]``).
+
+    Returns
+    -------
+    list of Path
+        The files updated.
+
+    Raises
+    ------
+    ModelFileError, MetadataError
+        Unreadable model, ``x`` of the wrong shape, a bad sensor name; ``onnx`` not installed for an ONNX file
+        (it is in the ``train`` extra).
+    """
+    from engines.linear_engine import LinearEngine, _write_npz
+
+    if sensor not in (None, "unmodulated", "modulated"):
+        raise MetadataError(f"sensor must be 'unmodulated' or 'modulated', got {sensor!r}")
+    path = Path(path)
+    files = sorted(path.glob("model_*.onnx")) if path.is_dir() else [path]
+    if not files or not all(f.exists() for f in files):
+        raise ModelFileError(f"{path}: no model file (or no model_*.onnx in the directory)")
+    done = []
+    for f in files:
+        if f.suffix == ".npz":
+            engine = LinearEngine(f)
+        elif f.suffix == ".onnx":
+            from engines.onnx_engine import OnnxEngine
+
+            engine = OnnxEngine(f, provider="cpu", threads=1, warmup=0, spin=False)
+        else:
+            raise ModelFileError(f"{f}: unknown model type {f.suffix!r}; expected .onnx or .npz")
+        shape = tuple(engine.input_shape)
+        xr = default_reference_inputs(shape) if x is None else np.ascontiguousarray(x, np.float32)
+        if xr.ndim != 4 or xr.shape[1:] != shape:
+            raise MetadataError(f"{f}: reference inputs {xr.shape} must be (N, {', '.join(map(str, shape))})")
+        y = np.stack([engine.run(np.ascontiguousarray(xi)) for xi in xr])
+        meta = engine.metadata
+        by = "numpy" if f.suffix == ".npz" else "onnxruntime CPUExecutionProvider"
+        if sensor is not None:
+            meta = ModelMetadata(meta.input_shape, meta.n_modes, meta.basis_id, meta.training_data_hash,
+                                 meta.code_version, meta.precision, meta.kind, meta.preprocess,
+                                 {**meta.extra, "sensor": sensor})
+        meta = meta.with_reference(ReferenceOutputs(xr, y, reference_rtol(meta.precision), by))
+        if f.suffix == ".npz":
+            _write_npz(f, engine.control_matrix, engine.valid_index, meta)
+        else:
+            from engines.onnx_engine import write_onnx_metadata
+
+            write_onnx_metadata(f, meta)
+        done.append(f)
+    return done

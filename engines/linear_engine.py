@@ -8,7 +8,8 @@ File format (``.npz``, written by :func:`save_linear`):
 
 ``control_matrix``  (n_modes, n_valid) float32, nm per unit of preprocessed input
 ``valid_index``     (n_valid,) int64, indices into the flattened (4, P, P) input (C order)
-``metadata``        0-d unicode array holding :meth:`ModelMetadata.to_json` (kind "linear")
+``metadata``        0-d unicode array holding :meth:`ModelMetadata.to_json` (kind "linear"), with its reference
+                    inputs/outputs (:class:`~engines.metadata.ReferenceOutputs`)
 """
 
 from __future__ import annotations
@@ -19,13 +20,13 @@ from pathlib import Path
 import numpy as np
 
 from engines.errors import InputShapeError, MetadataError, ModelFileError
-from engines.metadata import ModelMetadata
+from engines.metadata import ModelMetadata, ReferenceOutputs, default_reference_inputs
 
 __all__ = ["LinearEngine", "save_linear"]
 
 
 def save_linear(path: str | Path, control_matrix: np.ndarray, metadata: ModelMetadata,
-                valid_mask: np.ndarray | None = None) -> Path:
+                valid_mask: np.ndarray | None = None, reference_x: np.ndarray | None = None) -> Path:
     """Write a linear reconstructor file readable by :func:`engines.load_engine`.
 
     Parameters
@@ -38,6 +39,9 @@ def save_linear(path: str | Path, control_matrix: np.ndarray, metadata: ModelMet
         Its ``input_shape``/``n_modes`` must agree with the matrix; ``kind`` is forced to "linear".
     valid_mask : (4, P, P) bool, optional
         Which input pixels the columns refer to (C order); default every pixel.
+    reference_x : (N, 4, P, P) float32, optional
+        Reference inputs stored with what this file computes for them (default
+        :func:`~engines.metadata.default_reference_inputs`).
 
     Raises
     ------
@@ -56,9 +60,27 @@ def save_linear(path: str | Path, control_matrix: np.ndarray, metadata: ModelMet
                             f"n_valid={idx.size})")
     meta = ModelMetadata(metadata.input_shape, metadata.n_modes, metadata.basis_id, metadata.training_data_hash,
                          metadata.code_version, "fp32", "linear", metadata.preprocess, dict(metadata.extra))
-    with path.open("wb") as f:
-        np.savez(f, control_matrix=cm, valid_index=idx, metadata=np.array(meta.to_json()))
+    x = default_reference_inputs(shape) if reference_x is None else np.ascontiguousarray(reference_x, np.float32)
+    if x.ndim != 4 or x.shape[1:] != shape:
+        raise MetadataError(f"reference_x shape {x.shape} != (N, {', '.join(map(str, shape))})")
+    y = np.stack([_mvm(cm, idx, xi) for xi in x])
+    meta = meta.with_reference(ReferenceOutputs(x, y, 1e-3, "numpy"))
+    _write_npz(path, cm, idx, meta)
     return path
+
+
+def _mvm(cm: np.ndarray, idx: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """What :meth:`LinearEngine.run` computes (the reference outputs use the same arithmetic)."""
+    out = np.empty(cm.shape[0], np.float32)
+    np.dot(cm, np.take(x.reshape(-1), idx), out=out)
+    return out
+
+
+def _write_npz(path: Path, cm: np.ndarray, idx: np.ndarray, meta: ModelMetadata) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    with tmp.open("wb") as f:
+        np.savez(f, control_matrix=cm, valid_index=idx, metadata=np.array(meta.to_json()))
+    tmp.replace(path)  # atomic: a reader never sees half a file
 
 
 class LinearEngine:
@@ -103,6 +125,7 @@ class LinearEngine:
             raise MetadataError(f"{self.path}: control_matrix {cm.shape} / valid_index ({idx.size}) disagree with "
                                 f"metadata input_shape {self.input_shape}, n_modes {self.n_modes}")
         self.control_matrix = cm
+        self.valid_index = idx
         # all pixels valid: skip the gather (one fewer pass over the frame)
         self._idx = None if idx.size == n_in and np.array_equal(idx, np.arange(n_in)) else idx
         self._xv = np.empty(idx.size, np.float32)

@@ -24,7 +24,7 @@ import onnxruntime as ort
 from engines.errors import InputShapeError, MetadataError, ModelFileError, ProviderError
 from engines.metadata import ModelMetadata
 
-__all__ = ["OnnxEngine", "resolve_provider", "session_options"]
+__all__ = ["OnnxEngine", "resolve_provider", "session_options", "write_onnx_metadata"]
 
 log = logging.getLogger(__name__)
 
@@ -81,6 +81,34 @@ def session_options(threads: int | None = None, spin: bool = True) -> ort.Sessio
     so.add_session_config_entry("session.set_denormal_as_zero", "1")
     so.log_severity_level = 3
     return so
+
+
+def write_onnx_metadata(path: str | Path, meta: ModelMetadata) -> None:
+    """Replace the ``metadata_props`` of an ONNX file with ``meta`` (atomically: temporary file, rename).
+
+    Needs the ``onnx`` package (``train`` extra); the daemon never calls this.
+
+    Raises
+    ------
+    ModelFileError
+        ``onnx`` is not installed, or the file does not parse.
+    """
+    try:
+        import onnx
+    except ImportError:
+        raise ModelFileError("writing ONNX metadata needs the onnx package (pip install -e '.[train]')") from None
+    path = Path(path)
+    try:
+        m = onnx.load(str(path))
+    except Exception as exc:  # DecodeError and friends: no common base
+        raise ModelFileError(f"{path}: not a loadable ONNX model ({type(exc).__name__}: {exc})") from None
+    del m.metadata_props[:]
+    onnx.helper.set_model_props(m, meta.to_props())
+    m.producer_name = "upwfs-rtc"
+    m.doc_string = f"CNN PWFS reconstructor {meta.input_shape} -> {meta.n_modes} modes (nm), {meta.precision}"
+    tmp = path.with_name(f".{path.name}.tmp")
+    onnx.save(m, str(tmp))
+    tmp.replace(path)
 
 
 class OnnxEngine:

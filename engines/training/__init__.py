@@ -6,6 +6,7 @@ Layout:
 - ``loss``     relative_rms_loss
 - ``data``     on-disk chunk format: write_chunk, completed_chunks, finalize_dataset, ChunkDataset
 - ``trainer``  TrainConfig, train, load_checkpoint
+- ``distributed``  torchrun/DDP: init (no process group without WORLD_SIZE), DistContext, share, shutdown
 - ``export``   export_onnx (FP32/FP16/int8 + metadata + validation), relative_rms_error
 """
 

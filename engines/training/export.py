@@ -33,7 +33,13 @@ import onnx
 import onnxruntime as ort
 import torch
 
-from engines.metadata import ModelMetadata
+from engines.metadata import (
+    REFERENCE_FRAMES,
+    ModelMetadata,
+    ReferenceOutputs,
+    reference_rtol,
+)
+from engines.onnx_engine import write_onnx_metadata
 from engines.training.model import CnnReconstructor
 
 __all__ = ["export_onnx", "fp16_arithmetic_estimate", "fp32_modules", "fp32_node_names", "relative_rms_error"]
@@ -46,15 +52,6 @@ def relative_rms_error(a: np.ndarray, b: np.ndarray, eps: float = 1e-12) -> floa
     a = np.asarray(a, np.float64).reshape(len(a), -1)
     b = np.asarray(b, np.float64).reshape(len(b), -1)
     return float(np.mean(np.linalg.norm(a - b, axis=1) / (np.linalg.norm(b, axis=1) + eps)))
-
-
-def _write_props(path: Path, meta: ModelMetadata) -> None:
-    m = onnx.load(str(path))
-    del m.metadata_props[:]
-    onnx.helper.set_model_props(m, meta.to_props())
-    m.producer_name = "upwfs-rtc"
-    m.doc_string = f"CNN PWFS reconstructor {meta.input_shape} -> {meta.n_modes} modes (nm), {meta.precision}"
-    onnx.save(m, str(path))
 
 
 def _ort_run(path: Path, x: np.ndarray) -> np.ndarray:
@@ -200,7 +197,9 @@ def export_onnx(model: CnnReconstructor, metadata: ModelMetadata, out_dir: str |
     model : CnnReconstructor
         Trained model; put in eval mode with its f(0) anchor frozen (the caller's object is modified).
     metadata : ModelMetadata
-        Written into every file (``precision`` set per file; validation errors added to ``extra``).
+        Written into every file (``precision`` set per file; validation errors added to ``extra``), with the
+        file's reference outputs for the first :data:`~engines.metadata.REFERENCE_FRAMES` of ``x_val``. Put
+        the sensor in ``metadata.extra["sensor"]`` (the daemon checks it).
     out_dir : str or Path
         Created if needed.
     x_val : (N, 4, P, P) float32, optional
@@ -264,8 +263,13 @@ def export_onnx(model: CnnReconstructor, metadata: ModelMetadata, out_dir: str |
                   "linear_truncation_error": model.linear.truncation_error})
     base = ModelMetadata(metadata.input_shape, metadata.n_modes, metadata.basis_id, metadata.training_data_hash,
                          metadata.code_version, "fp32", "cnn", metadata.preprocess, extra)
+    # every file carries the first validation frames and its own outputs for them (ORT CPU, as the daemon's
+    # startup/swap check recomputes them): real frames exercise the CNN where it works
+    x_ref = np.ascontiguousarray(x_val[:REFERENCE_FRAMES])
     for prec, path in files.items():
-        _write_props(Path(path), base.with_precision(prec))
+        ref = ReferenceOutputs(x_ref, _ort_run(Path(path), x_ref), reference_rtol(prec),
+                               "onnxruntime CPUExecutionProvider")
+        write_onnx_metadata(Path(path), base.with_precision(prec).with_reference(ref))
     report = {"files": files, "errors": errors, "input_shape": list(shape), "n_modes": model.n_modes,
               "n_validation_frames": len(x_val)}
     (out_dir / "export_report.json").write_text(json.dumps(report, indent=2))

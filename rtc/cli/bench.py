@@ -10,6 +10,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "sim": ("rtc.bench.sim", "simulator frames/s (unmodulated, modulated, atmosphere, DM) vs hcipy"),
     "engine": ("rtc.bench.engine", "reconstructor latency per engine x precision x provider vs dense MVM"),
     "loop": ("rtc.bench.loop", "end-to-end WFS frame -> DM command latency of the daemon"),
+    "control": ("rtc.bench.control", "DM post gaps at 2 kHz while a client sends each kind of control message"),
     "stalls": ("rtc.bench.stalls", "how often a spinning thread loses its CPU, how late a sleeper wakes"),
     "record": ("rtc.bench.record", "recorder throughput and drops at 4x64x64 float32, 2 kHz"),
 }

@@ -1,13 +1,17 @@
 """``rtc ctl``: the operator's client of a running daemon (ZeroMQ REQ, msgpack), and a telemetry listener.
 
-Chain: this CLI -> ``control.endpoint`` of ``rtc run`` (:mod:`rtc.daemon.server`) -> reply printed (``--json`` for
-machine output). Exit code 0 when the daemon accepted the command, 1 when it refused it (the reason is printed)
-or did not answer, 2 on a usage error.
+Chain: this CLI -> ``control.endpoint`` of ``rtc run`` (:mod:`rtc.daemon.server`) -> reply printed: tables with
+units and UTC ISO-8601 times for ``params``/``stats``/``trips`` (``--json`` for machine output, raw values).
+Exit code 0 when the daemon accepted the command, 1 when it refused it (the reason is printed) or did not
+answer, 2 on a usage error. With CURVE on the daemon (``control.curve_secret_key_file``), give this client's
+key pair (``--curve-key NAME.key_secret``) and the daemon's public key (``--server-key SERVER.key``);
+``rtc ctl keygen DIR NAME`` writes a pair.
 """
 
 from __future__ import annotations
 
 import argparse
+import datetime
 import json
 import sys
 from pathlib import Path
@@ -26,11 +30,16 @@ def _build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="rtc ctl", description="Talk to a running control daemon (rtc run).",
         epilog="examples: rtc ctl status | rtc ctl set gain 0.4 | rtc ctl set gain_factors @g.npy | "
-               "rtc ctl loop on | rtc ctl step 100 | rtc ctl swap engines/models/small_cnn.onnx | "
-               "rtc ctl telemetry --count 5. Environment: MILK_SHM_DIR is not read (the daemon owns streams).")
+               "rtc ctl loop on | rtc ctl step 100 | rtc ctl swap engines/models/small_cnn_fp16.onnx | "
+               "rtc ctl telemetry --count 5 | rtc ctl keygen /etc/rtc/curve ops. "
+               "Environment: MILK_SHM_DIR is not read (the daemon owns streams).")
     p.add_argument("--endpoint", default=DEFAULT_ENDPOINT, help=f"control endpoint (default {DEFAULT_ENDPOINT})")
-    p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for the reply (default 10)")
-    p.add_argument("--json", action="store_true", help="print the reply as JSON")
+    p.add_argument("--timeout", type=float, default=None,
+                   help="seconds to wait for the reply (default 10; swap: 120)")
+    p.add_argument("--json", action="store_true", help="print the reply as JSON (raw values, epoch times)")
+    p.add_argument("--curve-key", metavar="NAME.key_secret",
+                   help="this client's CURVE key pair (needs --server-key; the daemon must list NAME.key)")
+    p.add_argument("--server-key", metavar="SERVER.key", help="the daemon's CURVE public key file")
     sub = p.add_subparsers(dest="command", required=True)
     for name, text in (("status", "loop state, counters, latency"), ("stats", "per-stage timing statistics"),
                        ("params", "the parameters with types and limits"), ("trips", "the last safety trips"),
@@ -50,6 +59,10 @@ def _build_parser() -> argparse.ArgumentParser:
     sw.add_argument("path")
     sw.add_argument("--reference", help=".npz with reference 'x' and 'y' to check the new engine against")
     sw.add_argument("--atol", type=float, help="tolerance of the reference check, nm")
+    sw.add_argument("--warmup", type=int, help="warm-up runs before the switch (0 to 1000; default engine.warmup_runs)")
+    kg = sub.add_parser("keygen", help="write a CURVE key pair DIR/NAME.key (public) and DIR/NAME.key_secret")
+    kg.add_argument("dir")
+    kg.add_argument("name")
     te = sub.add_parser("telemetry", help="print telemetry snapshots from the PUB socket")
     te.add_argument("--telemetry-endpoint", default=DEFAULT_TELEMETRY)
     te.add_argument("--count", type=int, default=5)
@@ -93,18 +106,78 @@ def _message(args: argparse.Namespace) -> dict:
             msg["reference"] = str(Path(args.reference).resolve())
         if args.atol is not None:
             msg["atol"] = args.atol
+        if args.warmup is not None:
+            msg["warmup"] = args.warmup
         return msg
     return {"cmd": c.replace("-", "_")}
 
 
-def _print(reply: dict, as_json: bool) -> None:
+_TIME_KEYS = ("pong", "time_s", "t")  # epoch seconds in replies, shown as UTC ISO-8601
+
+
+def _iso(t: float) -> str:
+    """Epoch seconds as UTC ISO-8601 with milliseconds, e.g. 2026-05-09T08:40:01.123Z."""
+    return datetime.datetime.fromtimestamp(t, datetime.timezone.utc).isoformat(timespec="milliseconds")[:-6] + "Z"
+
+
+def _table(header: list[str], rows: list[list[str]]) -> str:
+    """Left-aligned text columns, header underlined."""
+    widths = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(header)]
+    line = "  ".join(f"{h:<{w}}" for h, w in zip(header, widths)).rstrip()
+    out = [line, "  ".join("-" * w for w in widths)]
+    out += ["  ".join(f"{c:<{w}}" for c, w in zip(r, widths)).rstrip() for r in rows]
+    return "\n".join(out)
+
+
+def _num(v: object) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
+def _params_table(params: list[dict]) -> str:
+    rows = [[p["name"], p["kind"], "x".join(map(str, p["shape"])) or "-", _num(p["lo"]), _num(p["hi"]),
+             p["unit"] or "-", p["doc"]] for p in params]
+    return _table(["name", "type", "shape", "min", "max", "unit", "meaning"], rows)
+
+
+def _stats_table(st: dict) -> str:
+    units = {"rate_hz": ("rate", "Hz"), "window": ("window", "frames")}
+    head = "  ".join(f"{units.get(k, (k,))[0]} {_num(v)}{' ' + units[k][1] if k in units else ''}"
+                     for k, v in st.items() if k != "stages")
+    keys = ("median_us", "p90_us", "p99_us", "p999_us", "max_us")
+    rows = [[stage, *(f"{v[k]:.1f}" for k in keys)] for stage, v in st["stages"].items()]
+    return head + "\n" + _table(["stage", "median (µs)", "p90 (µs)", "p99 (µs)", "p99.9 (µs)", "max (µs)"], rows)
+
+
+def _trips_table(trips: list[dict]) -> str:
+    if not trips:
+        return "no safety trips since the daemon started"
+    rows = [[_iso(t["time_s"]), str(t["frame"]), t["reason"]] for t in trips]
+    return _table(["time (UTC)", "frame", "reason"], rows)
+
+
+def _print(reply: dict, as_json: bool, command: str = "") -> None:
     reply = _plain(reply)
     if as_json:
         print(json.dumps(reply, indent=1))
         return
+    if command == "params":
+        print(_params_table(reply["params"]))
+        return
+    if command == "stats":
+        print(_stats_table(reply["stats"]))
+        return
+    if command == "trips":
+        print(_trips_table(reply["trips"]))
+        return
     for k, v in reply.items():
         if k == "ok":
             continue
+        if k in _TIME_KEYS and isinstance(v, (int, float)):
+            v = _iso(v)
         if isinstance(v, dict):
             inner = "  ".join(f"{a}={b:.1f}" if isinstance(b, float) else f"{a}={b}" for a, b in v.items())
             print(f"{k:>18}: {inner}")
@@ -112,7 +185,7 @@ def _print(reply: dict, as_json: bool) -> None:
             print(f"{k:>18}: {v}")
 
 
-def _telemetry(args: argparse.Namespace) -> int:
+def _telemetry(args: argparse.Namespace, curve: dict | None = None) -> int:
     import zmq
 
     from rtc.daemon.protocol import unpack
@@ -121,6 +194,9 @@ def _telemetry(args: argparse.Namespace) -> int:
     sock.setsockopt(zmq.LINGER, 0)
     sock.setsockopt(zmq.RCVTIMEO, int(args.timeout * 1e3))
     sock.setsockopt(zmq.SUBSCRIBE, b"telemetry")
+    if curve:  # a telemetry endpoint beyond loopback is CURVE-protected like the control one
+        sock.curve_publickey, sock.curve_secretkey, sock.curve_serverkey = curve["public"], curve["secret"], \
+            curve["server"]
     sock.connect(args.telemetry_endpoint)
     try:
         for _ in range(args.count):
@@ -143,15 +219,47 @@ def _telemetry(args: argparse.Namespace) -> int:
     return 0
 
 
+def _curve(args: argparse.Namespace) -> dict | None:
+    from rtc.daemon.curve import client_keys
+
+    if bool(args.curve_key) != bool(args.server_key):
+        raise ValueError("--curve-key and --server-key go together (this client's pair, the daemon's public key)")
+    return client_keys(args.curve_key, args.server_key) if args.curve_key else None
+
+
+def _keygen(args: argparse.Namespace) -> int:
+    from rtc.daemon.curve import keygen
+
+    try:
+        public, secret = keygen(args.dir, args.name)
+    except (OSError, ValueError) as exc:
+        print(f"rtc ctl keygen: {exc}", file=sys.stderr)
+        return 1
+    print(f"public key {public} (give it to the daemon: control.curve_authorized_keys_dir, or as --server-key)")
+    print(f"secret key {secret} (keep it private: control.curve_secret_key_file, or as --curve-key)")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     try:
         args = _build_parser().parse_args(argv)
     except SystemExit as exc:
         return int(exc.code or 0)
-    if args.command == "telemetry":
-        return _telemetry(args)
+    if args.command == "keygen":
+        return _keygen(args)
+    from rtc.errors import RtcError
+
     try:
-        reply = request(args.endpoint, _message(args), args.timeout)
+        curve = _curve(args)
+    except (RtcError, ValueError) as exc:
+        print(f"rtc ctl: {exc}", file=sys.stderr)
+        return 2
+    if args.timeout is None:
+        args.timeout = 120.0 if args.command == "swap" else 10.0
+    if args.command == "telemetry":
+        return _telemetry(args, curve)
+    try:
+        reply = request(args.endpoint, _message(args), args.timeout, curve=curve)
     except (TimeoutError, OSError) as exc:
         print(f"rtc ctl: {exc}", file=sys.stderr)
         return 1
@@ -159,7 +267,7 @@ def main(argv: list[str] | None = None) -> int:
         err = reply.get("error", reply) if isinstance(reply, dict) else reply
         print(f"rtc ctl: refused: {err}", file=sys.stderr)
         return 1
-    _print(reply, args.json)
+    _print(reply, args.json, args.command)
     return 0
 
 

@@ -11,6 +11,8 @@ import argparse
 import logging
 import signal
 import sys
+import time
+from pathlib import Path
 
 from conftree import ConfigError, parse_overrides
 
@@ -32,6 +34,9 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--telemetry", help="telemetry PUB endpoint (overrides control.telemetry_endpoint)")
     p.add_argument("--loop-on", action="store_true", help="close the loop at start")
     p.add_argument("--frames", type=int, default=None, help="stop after N frames (tests, benchmarks)")
+    p.add_argument("--write-config", metavar="OUT", type=Path,
+                   help="write CONFIG with the overrides as a self-contained file (every key, absolute paths) to "
+                        "OUT and exit: e.g. /etc/rtc/aol0.toml for the systemd unit (systemd/README.md)")
     return p
 
 
@@ -42,7 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     from rtc.daemon.loop import RtcLoop
     from rtc.daemon.rtsettings import apply_realtime, gc_on
     from rtc.daemon.sdnotify import Notifier
-    from rtc.daemon.server import ControlServer
+    from rtc.daemon.server import ControlServer, check_control_config
     from rtc.errors import RtcError
     from streams import StreamError
 
@@ -55,19 +60,32 @@ def main(argv: list[str] | None = None) -> int:
             ctl["telemetry_endpoint"] = args.telemetry
         if args.loop_on:
             overrides.setdefault("controller", {})["loop_on_at_start"] = True
+        if args.write_config:
+            from rtc.daemon.config import write_loop_config
+
+            write_loop_config(args.config, args.write_config, overrides)
+            print(f"rtc run: wrote {args.write_config} (from {args.config}; paths absolute)")
+            return 0
         cfg = load_loop_config(args.config, overrides)
-    except ConfigError as exc:
+        check_control_config(cfg.control, cfg)  # an exposed endpoint is refused before anything loads
+    except (ConfigError, RtcError, OSError) as exc:
         print(f"rtc run: {exc}", file=sys.stderr)
         return 1
     notifier = Notifier()
     server = None
     loop = None
     try:
+        log.info("loading engine %s (warm-up %d runs)", cfg.engine.path, cfg.engine.warmup_runs)
         loop = RtcLoop(cfg)
+        src = cfg.input.stream
+        log.info("waiting for stream %s (input.open_timeout_s %g)", src, cfg.input.open_timeout_s)
+        t0 = time.monotonic()
         loop.open_streams()
-        server = ControlServer(loop, cfg.control.endpoint, cfg.control.telemetry_endpoint,
-                               cfg.realtime.control_cpus)
+        shape = getattr(loop.reader, "shape", None) or ()
+        log.info("stream %s is up (%s) after %.1f s", src, "x".join(map(str, shape)) or "?", time.monotonic() - t0)
+        server = ControlServer.from_config(loop)
         server.start()
+        notifier.add_check(server.health)  # a dead or stalled control thread withholds WATCHDOG=1
     except (RtcError, EngineError, StreamError, OSError) as exc:
         print(f"rtc run: {exc}", file=sys.stderr)
         if loop is not None:

@@ -1,8 +1,10 @@
 """The daemon's control commands: what each ``{"cmd": ...}`` message does, run in the control thread.
 
 Chain: :class:`rtc.daemon.server.ControlServer` decodes a message -> :meth:`Commands.dispatch` validates it
-(:mod:`rtc.daemon.params`), logs the change, and queues a closure that the loop runs at its next frame boundary
-(:meth:`rtc.daemon.loop.RtcLoop.submit`). Slow work (engine swap, preprocessor rebuild) happens here, never in the loop.
+(:mod:`rtc.daemon.params`), logs the change, and asks the loop through its API (:class:`rtc.daemon.loop.RtcLoop`:
+``set_param``, ``zero``, ``run_steps``, ``reset_counters``, ``hand_over``; reads through ``param_value``,
+``status``, ``telemetry``, ``trips``, ``statistics``), which applies it at its next frame boundary. Slow work
+(engine swap, preprocessor rebuild) happens in the caller's thread, never in the loop.
 
 Commands: ``ping``, ``status``, ``stats``, ``params``, ``get NAME``, ``set NAME VALUE``, ``loop on|off``,
 ``zero``, ``step N``, ``reset_counters``, ``swap PATH``, ``trips``.
@@ -15,17 +17,12 @@ import time
 
 import numpy as np
 
-from rtc.daemon.loop import build_preprocessor
 from rtc.daemon.swap import prepare_swap
 from rtc.errors import ParamError, ProtocolError
 
 __all__ = ["Commands"]
 
 log = logging.getLogger(__name__)
-
-_CONTROLLER = ("gain", "leak", "mult", "limit", "gain_factors", "leak_factors", "mult_factors", "limit_factors",
-               "zeropoint")
-_PREPROCESS = ("dark", "reference", "image_norm", "flux_min")
 
 
 def _summary(v: object) -> str:
@@ -60,54 +57,22 @@ class Commands:
         return {"pong": time.time()}
 
     def cmd_status(self, msg: dict) -> dict:
-        lp = self.loop
-        st = lp.timer.statistics(("total",))
-        ctl = lp.controller
-        return {
-            "name": lp.cfg.name, "state": lp.state, "loop": ctl.closed, "steps_left": ctl.steps_left,
-            "engine": lp.engine_label, "provider": getattr(lp.engine, "provider", "?"),
-            "n_modes": lp.n_modes, "n_act": lp.n_act, "input": lp.cfg.input.stream, "input_kind": lp.cfg.input.kind,
-            "frames": st.frames, "missed_frames": st.missed_frames, "timeouts": st.timeouts,
-            "overruns": st.overruns, "errors": lp.errors, "rate_hz": st.rate_hz,
-            "latency_us": st.stages["total"].as_dict(), "last_trip": lp.last_trip,
-            "trips": lp.safety.trip_count, "safety": lp.safety.enabled,
-            "limit_hits_total": int(ctl.limit_hits.sum()), "changes": self.changes,
-        }
+        return {**self.loop.status(), "changes": self.changes}
 
     def cmd_stats(self, msg: dict) -> dict:
-        return {"stats": self.loop.timer.statistics().as_dict()}
+        return {"stats": self.loop.statistics().as_dict()}
 
     def cmd_params(self, msg: dict) -> dict:
         return {"params": self.loop.params.describe()}
 
     def cmd_trips(self, msg: dict) -> dict:
-        return {"trips": [t._asdict() for t in self.loop.safety.trips]}
+        return {"trips": self.loop.trips()}
 
     def cmd_get(self, msg: dict) -> dict:
         name = msg.get("name")
         if not isinstance(name, str) or name not in self.loop.params:
             self.loop.params.validate(name, None)  # raises the 'unknown parameter' error
-        return {"name": name, "value": self._value(name)}
-
-    def _value(self, name: str) -> object:
-        lp = self.loop
-        ctl = lp.controller
-        if name == "loop":
-            return ctl.closed
-        if name in _CONTROLLER:
-            v = getattr(ctl, name)
-            return v.copy() if isinstance(v, np.ndarray) else v
-        if name == "safety":
-            return lp.safety.enabled
-        if name == "flux_min":
-            return lp.safety.flux_min
-        if name == "max_modes_at_limit":
-            return lp.safety.max_modes_at_limit
-        if name == "telemetry_hz":
-            return lp.telemetry_hz
-        prm = lp.pre.params
-        v = getattr(prm, name)
-        return np.zeros(prm.frame_shape, np.float32) if v is None else v
+        return {"name": name, "value": self.loop.param_value(name)}
 
     # ------------------------------------------------------------------ changes
     def cmd_set(self, msg: dict) -> dict:
@@ -116,40 +81,13 @@ class Commands:
         if "value" not in msg:
             raise ParamError(f"set {name}: no 'value' in the request")
         value = lp.params.validate(name, msg["value"])
-        old = self._value(name)
-        fn = self._setter(name, value)
-        applied = lp.submit(fn, wait=self._wait_s)
+        old = lp.param_value(name)
+        applied = lp.set_param(name, value, wait=self._wait_s)
         self.changes += 1
         log.info("set %s = %s (was %s)%s", name, _summary(value), _summary(old),
                  "" if applied else " [queued: no frame boundary yet]")
         lp.emit("param", name=name, old=old, new=value, applied=applied)
         return {"name": name, "applied": applied}
-
-    def _setter(self, name: str, value):
-        lp = self.loop
-        if name == "loop":
-            return lp.controller.loop_on if value else lp.controller.loop_off
-        if name in _CONTROLLER:
-            return lambda: lp.controller.set(name, value)
-        if name == "safety":
-            return lambda: setattr(lp.safety, "enabled", value)
-        if name == "max_modes_at_limit":
-            return lambda: setattr(lp.safety, "max_modes_at_limit", value)
-        if name == "telemetry_hz":
-            return lambda: setattr(lp, "telemetry_hz", value)
-        if name in _PREPROCESS:
-            overrides = dict(lp.overrides)
-            overrides[name] = value
-            pre = build_preprocessor(lp.cfg, lp.engine, overrides) if lp.raw_mode else None
-
-            def apply() -> None:
-                lp.overrides = overrides
-                if pre is not None:
-                    lp.pre = pre
-                if name == "flux_min":
-                    lp.safety.flux_min = value
-            return apply
-        raise ParamError(f"{name}: not settable")
 
     def cmd_loop(self, msg: dict) -> dict:
         state = msg.get("state")
@@ -159,13 +97,9 @@ class Commands:
 
     def cmd_zero(self, msg: dict) -> dict:
         lp = self.loop
-
-        def apply() -> None:
-            lp.controller.zero()
-            lp.dm.zero_loop()
-        applied = lp.submit(apply, wait=self._wait_s)
+        applied = lp.zero(wait=self._wait_s)
         self.changes += 1
-        log.info("zero: modal command and loop channel set to 0")
+        log.info("zero: modal command and loop channel set to 0 (DM posted)")
         lp.emit("event", kind="zero", applied=applied)
         return {"applied": applied}
 
@@ -173,14 +107,14 @@ class Commands:
         n = msg.get("n")
         if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= 10_000_000:
             raise ParamError(f"step: n must be an integer in [1, 10000000], got {n!r}")
-        applied = self.loop.submit(lambda: self.loop.controller.step(n), wait=self._wait_s)
+        applied = self.loop.run_steps(n, wait=self._wait_s)
         self.changes += 1
         log.info("step: loop closed for %d frames", n)
         self.loop.emit("event", kind="step", n=n, applied=applied)
         return {"n": n, "applied": applied}
 
     def cmd_reset_counters(self, msg: dict) -> dict:
-        applied = self.loop.submit(self.loop.controller.reset_counters, wait=self._wait_s)
+        applied = self.loop.reset_counters(wait=self._wait_s)
         log.info("limit-hit counters reset")
         self.loop.emit("event", kind="reset_counters", applied=applied)
         return {"applied": applied}
@@ -206,13 +140,4 @@ class Commands:
     # ------------------------------------------------------------------ telemetry
     def telemetry(self) -> dict:
         """The snapshot published on the PUB socket."""
-        lp = self.loop
-        st = lp.timer.statistics(("total", "inference"), last=1000)
-        return {
-            "t": time.time(), "name": lp.cfg.name, "state": lp.state, "loop": lp.controller.closed,
-            "frames": st.frames, "missed_frames": st.missed_frames, "rate_hz": st.rate_hz,
-            "latency_us": st.stages["total"].as_dict(), "inference_us": st.stages["inference"].as_dict(),
-            "last_cnt0": lp.last_cnt0, "trips": lp.safety.trip_count, "last_trip": lp.last_trip,
-            "modeval": lp.modeval.copy(), "modecmd": lp.controller.cmd.copy(),
-            "limit_hits": lp.controller.limit_hits.copy(),
-        }
+        return self.loop.telemetry()

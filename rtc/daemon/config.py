@@ -15,7 +15,8 @@ import conftree
 from conftree import bounds, choices
 
 __all__ = ["InputConfig", "EngineConfig", "PreprocessConfig", "ControllerConfig", "DmConfig", "OutputsConfig",
-           "SafetyConfig", "ControlConfig", "RealtimeConfig", "LoopConfig", "load_loop_config", "resolve_path"]
+           "SafetyConfig", "ControlConfig", "RealtimeConfig", "LoopConfig", "load_loop_config", "resolve_path",
+           "write_loop_config", "PATH_KEYS"]
 
 
 @dataclass(frozen=True)
@@ -27,10 +28,14 @@ class InputConfig:
     trigger_timeout_s: float = field(default=0.5, metadata=bounds(0.001, 60.0))
     open_timeout_s: float = field(default=30.0, metadata=bounds(0.0, 3600.0))  # wait for the stream to appear
     # 0: wake on the semaphore only. >0: sleep until this long before the next frame is due (from the
-    # measured period), then poll cnt0: the wake drops from the kernel's ~30-50 µs to ~10 µs for a share of a
-    # core. >= the frame period: never sleep (poll all the time; one CPU at 100 %: not with SCHED_FIFO, which
-    # the kernel throttles for 50 ms every second when a real-time task takes over 95 % of a CPU).
+    # measured period), then poll cnt0: a shorter, steadier wake than the kernel's (README: wait modes) for a
+    # share of a core. >= the frame period: never sleep (poll all the time; one CPU at 100 %: not with
+    # SCHED_FIFO, which the kernel throttles for 50 ms every second when a real-time task takes over 95 % of
+    # a CPU). See rtc/daemon/waiter.py.
     spin_us: float = field(default=0.0, metadata=bounds(0.0, 100000.0))
+    # the wavefront sensor behind the stream: every model (startup, fallback, swap) must declare the same one
+    # in its metadata ('sensor'). '': take it from the startup engine (then swaps must match it).
+    sensor: str = field(default="", metadata=choices("", "unmodulated", "modulated"))
 
 
 @dataclass(frozen=True)
@@ -87,8 +92,12 @@ class OutputsConfig:
     wfsim: str = "wfsim"
     wfsim_decimation: int = field(default=0, metadata=bounds(0, 100000))  # 0: no wfsim stream
     timing: str = "timing"  # per-frame stage times (µs, rtc.daemon.timing.STAGES order) for the recorder; '' disables
-    # semaphores (= concurrent readers) of every stream the daemon creates: each one costs ~1 µs per post
+    # semaphores (= concurrent readers) of every stream the daemon creates: each one is a sem_post per write
     nb_sem: int = field(default=4, metadata=bounds(1, 10))
+    # circular-buffer depth of the streams the daemon creates (outputs and the loop channel; 0: none), so
+    # that a reader that fell behind (the recorder: every_frame) catches up instead of losing frames;
+    # 256 frames = 128 ms at 2 kHz, longer than a recorder's chunk flush or a GC pause
+    cbsize: int = field(default=256, metadata=bounds(0, 100000))
 
 
 @dataclass(frozen=True)
@@ -104,6 +113,13 @@ class SafetyConfig:
     trip_on_timeout: bool = True  # no frame within the trigger timeout while closed
     on_trip: str = field(default="zero", metadata=choices("zero", "hold"))  # loop channel after a trip
     fallback_engine: str = ""  # linear .npz to switch to when the engine outputs NaN/Inf
+    # divergence interlock (rtc/daemon/safety.py): the modal command, mode by mode over windows of
+    # divergence_frames closed-loop frames, at divergence_growth x its baseline rms or more for
+    # divergence_windows windows in a row (and at least divergence_min_nm rms) opens the loop. 0 frames: off.
+    divergence_frames: int = field(default=50, metadata=bounds(0, 1000000))
+    divergence_windows: int = field(default=3, metadata=bounds(1, 1000))
+    divergence_growth: float = field(default=1.6, metadata=bounds(1.0, 1e6, lo_open=True))
+    divergence_min_nm: float = field(default=100.0, metadata=bounds(0.0, 1e7))
 
 
 @dataclass(frozen=True)
@@ -114,6 +130,10 @@ class ControlConfig:
     telemetry_endpoint: str = "tcp://127.0.0.1:5561"  # '' disables
     telemetry_hz: float = field(default=10.0, metadata=bounds(0.1, 1000.0))
     stats_ring: int = field(default=16384, metadata=bounds(16, 10000000))
+    # CURVE authentication (systemd/README.md): the server's NAME.key_secret and a folder of the accepted
+    # clients' NAME.key files (`rtc ctl keygen`); both or neither. Without it only loopback/ipc binds.
+    curve_secret_key_file: str = ""
+    curve_authorized_keys_dir: str = ""
 
 
 @dataclass(frozen=True)
@@ -170,3 +190,42 @@ def resolve_path(cfg: LoopConfig, p: str) -> Path:
     if cfg.base_dir and (Path(cfg.base_dir) / q).exists():
         return Path(cfg.base_dir) / q
     return q
+
+
+PATH_KEYS = (("engine", "path"), ("dm", "m2c"), ("controller", "factors"), ("preprocess", "reference"),
+             ("preprocess", "dark"), ("safety", "fallback_engine"), ("control", "curve_secret_key_file"),
+             ("control", "curve_authorized_keys_dir"))
+"""The file-path keys of a loop config (section, key)."""
+
+
+def write_loop_config(src: str | Path, out: str | Path, overrides: dict | None = None) -> LoopConfig:
+    """Write the loop config ``src`` with ``overrides`` merged in as a self-contained TOML file ``out``.
+
+    One source of truth for the demo and the benchmarks: they run a shipped config (``rtc/configs/*.toml``)
+    with only what they must change. The result is validated first (``ConfigError`` names the dotted key),
+    every key is written out, and relative file paths become absolute (resolved as ``rtc run`` resolves them
+    for ``src``), so the copy runs from any folder. Returns the config as loaded back from ``out``.
+    """
+    cfg = load_loop_config(src, overrides)
+    data = conftree.to_dict(cfg)
+    data.pop("base_dir")
+    for section, key in PATH_KEYS:
+        if data[section].get(key):
+            data[section][key] = str(resolve_path(cfg, data[section][key]).resolve())
+    lines = [f"# {Path(src).name} with overrides {overrides or {}}", f"name = {_toml(data.pop('name'))}"]
+    for section, values in data.items():
+        lines.append(f"\n[{section}]")
+        lines += [f"{k} = {_toml(v)}" for k, v in values.items() if v is not None]
+    out = Path(out)
+    out.write_text("\n".join(lines) + "\n")
+    return load_loop_config(out)
+
+
+def _toml(v: object) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml(x) for x in v) + "]"
+    return '"' + str(v).replace("\\", "\\\\").replace('"', '\\"') + '"'

@@ -1,7 +1,8 @@
 """DM channels: modal command -> loop channel, and the channel sum the DM hardware (or the simulator) applies.
 
-Chain: controller ``modecmd`` (nm) -> :func:`modes_to_dm` with M2C (µm surface per nm) -> ``dm00disp01`` ->
-:class:`DmCombiner` sums the channels (``00`` flat, ``01`` loop, ``02`` offsets, ...) -> ``dm00disp``.
+Chain: controller ``modecmd`` (nm) -> M2C (µm surface per nm, :meth:`DmCombiner.set_loop_command`) ->
+``dm00disp01`` -> :class:`DmCombiner` sums the channels (``00`` flat, ``01`` loop, ``02`` offsets, ...) ->
+``dm00disp``.
 
 The combiner reads the channels other than the loop's zero-copy from their streams, keeping a cached copy that
 is refreshed only when the channel's ``cnt0`` changed (a seqlock-style check: ``write`` flag clear and ``cnt0``
@@ -15,9 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
+from rtc.daemon.fastpath import project
 from rtc.errors import DaemonConfigError
 
-__all__ = ["load_m2c", "modes_to_dm", "sum_channels", "DmCombiner"]
+__all__ = ["load_m2c", "sum_channels", "DmCombiner"]
 
 log = logging.getLogger(__name__)
 
@@ -68,12 +70,6 @@ def load_m2c(path: str | Path, n_modes: int | None = None, n_act: int | None = N
     if not np.all(np.isfinite(m2c)):
         raise DaemonConfigError(f"{path}: M2C contains NaN or Inf")
     return np.ascontiguousarray(m2c, dtype=np.float32)
-
-
-def modes_to_dm(m2c: np.ndarray, modecmd: np.ndarray, out: np.ndarray) -> np.ndarray:
-    """DM surface command (µm) of a modal command (nm) into ``out`` (float32, ``n_act*n_act`` elements)."""
-    np.matmul(m2c, modecmd, out=out.reshape(-1))
-    return out
 
 
 def sum_channels(channels: list[np.ndarray], out: np.ndarray) -> np.ndarray:
@@ -133,7 +129,7 @@ class DmCombiner:
 
     def set_loop_command(self, m2c: np.ndarray, modecmd: np.ndarray) -> None:
         """Project the modal command onto the loop channel buffer (not yet posted)."""
-        np.dot(m2c, modecmd, out=self._loop_flat)  # same BLAS gemv as matmul, ~0.7 µs less dispatch
+        project(m2c, modecmd, self._loop_flat)
 
     def zero_loop(self) -> None:
         """Loop channel to zero (the DM goes to flat + offsets at the next post)."""
@@ -151,6 +147,23 @@ class DmCombiner:
     def post_loop_channel(self, atime_ns: int | None = None, trigger: tuple | None = None) -> None:
         """Write the loop's own channel (the command summed by the last :meth:`post`)."""
         _write(self.loop_channel, self.loop_cmd, atime_ns, trigger)
+
+    def post_all(self) -> None:
+        """Post the channel sum and the loop channel now, outside a frame (after a trip or ``zero`` while no
+        frame comes): what the DM shows and what the loop channel says agree at once."""
+        self.post()
+        self.post_loop_channel()
+
+    def replace_stream(self, old, new) -> None:
+        """Use ``new`` wherever ``old`` was (a stream re-created by another process and reopened)."""
+        if self.loop_channel is old:
+            self.loop_channel = new
+        if self.combined is old:
+            self.combined = new
+        for i, s in enumerate(self.others):
+            if s is old:
+                self.others[i] = new
+                self._cache_cnt0[i] = -1  # re-read it at the next post
 
     def saturated(self, stroke_um: float) -> int:
         """Actuators of the pending sum (operator channels + loop command) at or beyond ``±stroke_um``."""

@@ -1,14 +1,16 @@
 """The hot loop of one AO control loop: WFS frame -> preprocess -> engine -> modal filter -> DM, every frame timed.
 
-Chain: ``camwfs`` (raw (2P,2P), or (4,P,P) preprocessed upstream) -> :class:`engines.Preprocessor` ->
-engine -> ``<loop>_modeval`` -> :class:`~rtc.daemon.controller.ModalController` -> M2C -> ``dm00disp01`` ->
-channel sum -> ``dm00disp`` (posted once per processed frame, loop open or closed, so a lockstep simulator can
-wait on it) -> ``<loop>_modecmd``. Every output carries the input's ``atime`` and trigger.
+Chain: ``camwfs`` (raw (2P,2P), or (4,P,P) preprocessed upstream) -> :class:`~rtc.daemon.waiter.FrameWaiter`
+-> :class:`engines.Preprocessor` -> engine -> ``<loop>_modeval`` -> :class:`~rtc.daemon.controller.
+ModalController` -> M2C -> ``dm00disp01`` -> channel sum -> ``dm00disp`` (posted once per processed frame, loop
+open or closed, so a lockstep simulator can wait on it) -> ``<loop>_modecmd``. Every output carries the input's
+``atime`` and trigger. The streams themselves (opening, re-created or truncated files, a lost input) are
+:class:`~rtc.daemon.loopstreams.LoopStreams`.
 
 Threading: :meth:`RtcLoop.run` runs in one thread (the daemon's main thread). Other threads never touch the
-loop's buffers: they :meth:`RtcLoop.submit` closures that the loop runs at the next frame boundary (or at the
-next trigger timeout when no frame comes), and hand a prepared engine over through one reference
-(``_next_engine``), swapped at a frame boundary. Everything the per-frame path touches is preallocated.
+loop's buffers: they use the loop API below, whose requests run in the loop thread at the next frame boundary,
+or within :data:`~rtc.daemon.waiter.REQUEST_SLICE_S` when no frame comes, and hand a prepared engine over
+through one reference, swapped at a frame boundary. Everything the per-frame path touches is preallocated.
 """
 
 from __future__ import annotations
@@ -22,66 +24,34 @@ from typing import Callable
 
 import numpy as np
 
-from engines import EngineError, LowFluxError, Preprocessor, load_engine
+from engines import EngineError, LowFluxError
 from rtc.daemon.config import LoopConfig, resolve_path
 from rtc.daemon.controller import ModalController
-from rtc.daemon.dmcomb import DmCombiner, load_m2c
+from rtc.daemon.dmcomb import load_m2c
+from rtc.daemon.fastpath import clock_ns, sq_norm, stage_times_us
+from rtc.daemon.loop_api import LoopApi
+from rtc.daemon.loopstreams import HEALTH_PERIOD_S, LoopStreams
+from rtc.daemon.model_check import LoopModelSpec, ModelCheckError, check_model
+from rtc.daemon.modelio import build_preprocessor, open_engine
 from rtc.daemon.params import daemon_params
 from rtc.daemon.safety import SafetyMonitor
 from rtc.daemon.timing import STAGES, LoopTimer
+from rtc.daemon.waiter import REQUEST_SLICE_S, FrameWaiter, RequestsPending
 from rtc.errors import DaemonConfigError
-from streams import CLOCK_ISIO, Stream, StreamError, StreamNotFoundError, now_ns
+from streams import CLOCK_ISIO, StreamError
 
 __all__ = ["RtcLoop", "LOOP_STATES", "build_preprocessor", "open_engine"]
 
 log = logging.getLogger(__name__)
 
-LOOP_STATES = ("INIT", "ACTIVE", "PAUSED", "STOPPED", "ERROR", "CRASHED")
+LOOP_STATES = ("INIT", "ACTIVE", "STOPPED", "CRASHED")
+"""INIT (built, not running), ACTIVE (:meth:`RtcLoop.run` stepping), STOPPED (run returned), CRASHED (run raised)."""
 
-_clock_ns = time.clock_gettime_ns  # now_ns() without its Python frame: six stamps per frame
-
-
-def open_engine(cfg: LoopConfig, path: str | Path):
-    """Load the engine file ``path`` with the config's provider, precision and thread count."""
-    e = cfg.engine
-    options = {"threads": e.threads or None, "warmup": e.warmup_runs}
-    return load_engine(resolve_path(cfg, str(path)), provider=e.provider, precision=e.precision, **options)
+INPUT_REMINDER_S = 60.0
+"""While the input stream is lost, a reminder is logged this often (one line; the loss itself is logged once)."""
 
 
-def build_preprocessor(cfg: LoopConfig, engine, overrides: dict) -> Preprocessor:
-    """Preprocessor from the engine metadata, with config and run-time overrides (dark, reference, norm).
-
-    Raises
-    ------
-    DaemonConfigError
-        The engine carries no preprocessing constants and the config gives no reference.
-    """
-    prm = engine.metadata.preprocess
-    changes = {}
-    for key in ("dark", "reference"):
-        path = getattr(cfg.preprocess, key)
-        if key in overrides:
-            changes[key] = overrides[key]
-        elif path:
-            try:
-                changes[key] = np.load(resolve_path(cfg, path)).astype(np.float32)
-            except (OSError, ValueError) as exc:
-                raise DaemonConfigError(f"preprocess.{key}: cannot read {path!r} ({exc}); give a .npy of the "
-                                        "raw frame shape") from None
-    if "image_norm" in overrides:
-        changes["image_norm"] = overrides["image_norm"]
-    elif cfg.preprocess.image_norm is not None:
-        changes["image_norm"] = cfg.preprocess.image_norm
-    if cfg.safety.flux_min > 0 or "flux_min" in overrides:
-        floor = overrides.get("flux_min", cfg.safety.flux_min)
-        changes["min_flux"] = max(prm.min_flux if prm is not None else 0.0, floor)
-    if prm is None:
-        raise DaemonConfigError(f"engine {cfg.engine.path!r} has no preprocessing constants in its metadata; "
-                                "set input.kind = 'preprocessed' or re-export the model with them")
-    return Preprocessor(prm.replace(**changes) if changes else prm)
-
-
-class RtcLoop:
+class RtcLoop(LoopApi):
     """One loop: streams, engine, preprocessor, controller, safety and timing, stepped frame by frame.
 
     Parameters
@@ -89,15 +59,22 @@ class RtcLoop:
     cfg : LoopConfig
         The validated configuration.
     engine : Engine, optional
-        Use this engine instead of loading ``cfg.engine.path`` (tests, benchmark).
+        Use this engine instead of loading ``cfg.engine.path`` (tests, benchmark; not model-checked).
     m2c : ndarray, optional
         Use this modes-to-command matrix instead of loading ``cfg.dm.m2c``.
+
+    The loop API (what other threads may ask and read) is :class:`~rtc.daemon.loop_api.LoopApi`.
+
+    Read-only attributes: ``cfg``, ``state`` (:data:`LOOP_STATES`), ``engine``, ``engine_label``, ``n_modes``,
+    ``n_act``, ``input_shape``, ``params``, ``telemetry_hz``, ``errors``, ``last_trip``, ``last_cnt0``,
+    ``timer``, ``controller``, ``safety``, ``pre``, ``modeval``, ``streams``, ``reader``, ``m2c``.
     """
 
     def __init__(self, cfg: LoopConfig, engine=None, m2c: np.ndarray | None = None) -> None:
         self.cfg = cfg
         self.state = "INIT"
-        self.engine = engine if engine is not None else self._load_engine(cfg.engine.path)
+        given = engine is not None
+        self.engine = engine if given else self._load_engine(cfg.engine.path)
         self.n_modes = int(self.engine.n_modes)
         self.input_shape = tuple(self.engine.input_shape)
         basis = getattr(self.engine.metadata, "basis_id", "") or None
@@ -106,9 +83,13 @@ class RtcLoop:
         if self.m2c.shape[1] != self.n_modes:
             raise DaemonConfigError(f"M2C has {self.m2c.shape[1]} modes, the engine outputs {self.n_modes}")
         self.n_act = int(round(np.sqrt(self.m2c.shape[0])))
+        sensor = cfg.input.sensor or getattr(self.engine.metadata, "sensor", "")
+        self.model_spec = LoopModelSpec(self.input_shape, self.n_modes, basis or "", sensor)
         self.raw_mode = cfg.input.kind == "raw"
         self.overrides: dict = {}  # dark/reference/image_norm/flux_min set at run time
         self.pre = build_preprocessor(cfg, self.engine, self.overrides) if self.raw_mode else None
+        if not given:
+            self._check_model(self.engine, f"engine.path {cfg.engine.path!r}")
         raw_shape = tuple(self.pre.params.frame_shape) if self.pre is not None else None
         self.params = daemon_params(self.n_modes, raw_shape)
         c = cfg.controller
@@ -125,18 +106,15 @@ class RtcLoop:
         # (topic, payload) for the telemetry socket: parameter changes and loop events; appended from any
         # thread (deque appends are atomic), drained by the control server
         self.events: collections.deque = collections.deque(maxlen=4096)
-        # The control thread's telemetry snapshot needs the GIL for ~0.1 ms: it asks for the next frame
-        # boundary (snapshot_request) and the loop sets frame_done after that frame's outputs, so the work runs
-        # while the loop waits for its next frame instead of stalling it mid-frame (measured: at 2 kHz with
-        # the CNN, snapshots at random times cost ~one missed frame each).
-        self.snapshot_request = False
-        self.frame_done = threading.Event()
-        self.fallback = None  # (engine, preprocessor, label), loaded and warm before the loop starts
+        # wait_frame_boundary(): the control thread asks for the next frame boundary and the loop sets
+        # _frame_done after that frame's outputs, so the control work runs while the loop waits for its next
+        # frame instead of stalling it mid-frame (snapshots at random times cost missed frames at 2 kHz)
+        self._snapshot_request = False
+        self._frame_done = threading.Event()
+        self.fallback = None  # (engine, preprocessor, label), loaded, checked and warm before the loop starts
         if cfg.safety.fallback_engine:
             fb = self._load_engine(cfg.safety.fallback_engine)
-            if (fb.n_modes, tuple(fb.input_shape)) != (self.n_modes, self.input_shape):
-                raise DaemonConfigError(f"safety.fallback_engine: {fb.n_modes} modes / input {fb.input_shape} "
-                                        f"differ from the engine's {self.n_modes} / {self.input_shape}")
+            self._check_model(fb, f"safety.fallback_engine {cfg.safety.fallback_engine!r}")
             fb_pre = build_preprocessor(cfg, fb, self.overrides) if self.raw_mode else None
             self.fallback = (fb, fb_pre, f"fallback {cfg.safety.fallback_engine}")
         self._pending: collections.deque = collections.deque()
@@ -146,21 +124,30 @@ class RtcLoop:
         self.last_cnt0 = -1
         self.stop_requested = False
         self.errors = 0
+        self._error_log: dict[str, float] = {}  # frame-error message -> last time it was logged in full
         self._last_wake = 0
-        self._spin_ns = int(cfg.input.spin_us * 1e3)
-        self._period_ns = 0  # running estimate of the input frame period (spin wait)
-        self._last_writetime = 0
-        self._last_grid_cnt0 = 0
-        self._grid_ns = 0  # predicted write time of the last frame on the camera's schedule
-        self.streams: dict[str, Stream] = {}
-        self.reader = None
-        self.dm: DmCombiner | None = None
+        self._dm_dirty = False  # loop channel changed outside a frame: post it (and the sum) when idle
+        self._div_on = self.safety.divergence_frames > 0
+        self._next_health_ns = 0
+        self.input_lost = ""  # why the input stream is unusable ('' when it is fine)
+        self._input_next_try = 0.0
+        self._input_next_reminder = 0.0
+        self._missed_base = 0  # frames missed by the readers before the current one (input reopened)
+        self.io: LoopStreams | None = None
+        self.waiter: FrameWaiter | None = None
+        self._stop_event: threading.Event | None = None  # run()'s stop argument
 
     # ------------------------------------------------------------------ setup
     def _load_engine(self, path: str):
         if not path:
             raise DaemonConfigError("engine.path: required (an .onnx CNN or a .npz linear reconstructor)")
         return open_engine(self.cfg, path)
+
+    def _check_model(self, engine, label: str) -> dict:
+        try:
+            return check_model(engine, self.model_spec, label=label, atol=self.cfg.engine.swap_atol)
+        except ModelCheckError as exc:
+            raise DaemonConfigError(str(exc)) from None
 
     def _load_factors(self, path: Path) -> None:
         try:
@@ -175,86 +162,38 @@ class RtcLoop:
         """Stream name of a daemon output (``aol0_modeval``)."""
         return f"{self.cfg.name}_{suffix}"
 
+    @property
+    def streams(self) -> dict:
+        """The output and DM streams by role (``modeval``, ``dm00``, ``dm``, ...); empty before :meth:`open_streams`."""
+        return self.io.streams if self.io is not None else {}
+
+    @property
+    def reader(self):
+        """The input stream's reader (None while the input is lost)."""
+        return self.io.reader if self.io is not None else None
+
+    @property
+    def dm(self):
+        """The :class:`~rtc.daemon.dmcomb.DmCombiner` (None before :meth:`open_streams`)."""
+        return self.io.dm if self.io is not None else None
+
     def open_streams(self) -> None:
         """Open the input stream (waiting up to ``input.open_timeout_s``) and create/reuse every output."""
-        cfg = self.cfg
-        try:
-            src = Stream.open(cfg.input.stream, timeout=cfg.input.open_timeout_s)
-        except StreamNotFoundError as exc:
-            raise DaemonConfigError(f"input.stream: {exc}") from None
         expected = tuple(self.pre.params.frame_shape) if self.raw_mode else self.input_shape
-        if tuple(src.shape) != expected:
-            raise DaemonConfigError(f"input.stream {cfg.input.stream!r} has shape {src.shape}, the "
-                                    f"{'engine preprocessing' if self.raw_mode else 'engine input'} needs "
-                                    f"{expected} (input.kind = {cfg.input.kind!r})")
-        self.streams["input"] = src
-        if not self.raw_mode and src.dtype != np.float32:
-            raise DaemonConfigError(f"input.stream {cfg.input.stream!r} is {src.dtype}; preprocessed input "
-                                    "must be float32")
-        self.raw = np.zeros(src.shape, src.dtype) if self.raw_mode else None
-        mk = self._create
-        self.streams["modeval"] = mk(self.name(cfg.outputs.modeval), (self.n_modes,))
-        self.streams["modecmd"] = mk(self.name(cfg.outputs.modecmd), (self.n_modes,))
-        if cfg.outputs.wfsim_decimation:
-            self.streams["wfsim"] = mk(self.name(cfg.outputs.wfsim), self.input_shape)
-        if cfg.outputs.timing:
-            self.streams["timing"] = mk(self.name(cfg.outputs.timing), (len(STAGES),))
-        shape = (self.n_act, self.n_act)
-        chans = []
-        for k in range(cfg.dm.n_channels):
-            name = f"{cfg.dm.prefix}{k:02d}"
-            chans.append(mk(name, shape) if k == cfg.dm.loop_channel else self._open_or_create(name, shape))
-        self.streams.update({f"dm{k:02d}": s for k, s in enumerate(chans)})
-        # the combined stream is what the DM driver reads: if the driver (or the simulator) made it, open it
-        self.streams["dm"] = self._open_or_create(cfg.dm.prefix, shape)
-        loop_ch = chans[cfg.dm.loop_channel]
-        others = [s for k, s in enumerate(chans) if k != cfg.dm.loop_channel]
-        self.dm = DmCombiner(loop_ch, others, self.streams["dm"])
-        self.dm.loop_cmd[...] = loop_ch.array  # "hold" continuity across a daemon restart
-        if not np.all(np.isfinite(self.dm.loop_cmd)):
-            self.dm.zero_loop()
-        self.reader = src.reader()
-
-    def _open_or_create(self, name: str, shape: tuple) -> Stream:
-        # operators' channels (flat, offsets) and the DM driver's combined stream: never replace a valid one
-        # (that would lose the flat, or orphan the driver's reader)
+        io = LoopStreams(self.cfg, self.n_modes, self.input_shape, expected, self.n_act)
         try:
-            s = Stream.open(name)
-        except StreamError:
-            return self._create(name, shape)
-        if tuple(s.shape) != shape or s.dtype != np.float32:
-            s.close()
-            raise DaemonConfigError(f"DM channel {name!r} exists with shape {s.shape} {s.dtype}, the M2C needs "
-                                    f"{shape} float32; remove it (rtc streams rm {name}) or fix dm.m2c")
-        return s
+            io.open()
+        except BaseException:
+            io.close()
+            raise
+        self.io = io
+        r = io.reader
+        self.raw = np.zeros(r.shape, r.dtype) if self.raw_mode else None
+        self.waiter = FrameWaiter(r, self.cfg.input.spin_us, self.cfg.input.trigger_timeout_s, self._has_requests)
 
-    def _create(self, name: str, shape: tuple) -> Stream:
-        # reuse: readers of a stream we re-create after a restart stay attached (same inode)
-        return Stream.create(name, shape, np.float32, nb_sem=self.cfg.outputs.nb_sem, exist_ok="reuse")
-
-    # ------------------------------------------------------------------ cross-thread requests
-    def emit(self, topic: str, **data: object) -> None:
-        """Queue an event for the telemetry socket (topics ``param`` and ``event``), stamped with frame and time."""
-        self.events.append((topic, {**data, "frame": self.timer.frames, "t_ns": now_ns()}))
-
-    def submit(self, fn: Callable[[], object], wait: float | None = None) -> bool:
-        """Run ``fn()`` in the loop thread at the next frame boundary; optionally wait ``wait`` s for it.
-
-        Returns whether it ran within ``wait`` (True immediately when not waiting).
-        """
-        done = threading.Event()
-        self._pending.append((fn, done))
-        if self.state != "ACTIVE" and self.state != "PAUSED":
-            self._apply_pending()  # no loop thread running: apply here
-        return done.wait(wait) if wait else True
-
-    def hand_over(self, engine, pre: Preprocessor | None, label: str) -> None:
-        """Publish a fully prepared engine; the loop switches to it at the next frame boundary."""
-        self._next_engine = (engine, pre, label)
-        if self.state not in ("ACTIVE", "PAUSED"):
-            self._apply_pending()
-
-    def _apply_pending(self) -> None:
+    # ------------------------------------------------------------------ requests, in the loop thread
+    def _apply_pending(self, idle: bool = False) -> None:
+        """Run the queued requests; ``idle`` (no frame in flight): post the DM now if a request changed it."""
         nxt = self._next_engine
         if nxt is not None:
             self._next_engine = None
@@ -270,17 +209,38 @@ class RtcLoop:
             except Exception:  # a bad request must never end the loop; it is logged with its traceback
                 log.exception("control request failed in the loop thread")
             done.set()
+        if idle and self._dm_dirty:
+            self._post_idle()
+
+    def _post_idle(self) -> None:
+        """Post the DM sum, the loop channel and the modal command now (no frame is coming to carry them)."""
+        self._dm_dirty = False
+        dm = self.dm
+        if dm is None:
+            return
+        try:
+            dm.post_all()
+            self.streams["modecmd"].write(self.controller.cmd)
+        except StreamError as exc:
+            self._log_error(f"DM post outside a frame failed: {exc}")
 
     # ------------------------------------------------------------------ the frame
     def open_loop(self, reason: str) -> None:
-        """Open the loop for a safety reason (logged), zeroing or holding the loop channel as configured."""
+        """Open the loop for a safety reason (logged), zeroing or holding the loop channel as configured.
+
+        A zeroed channel reaches the DM with the frame being processed, or at once when there is none (the
+        timeout and error paths post it).
+        """
         self.controller.loop_off()
+        self.safety.reset_divergence()
         self.last_trip = reason
         self.safety.record(self.timer.frames, reason)
         self.emit("event", kind="trip", reason=reason)
         if self.cfg.safety.on_trip == "zero":
             self.controller.zero()
-            self.dm.zero_loop()
+            if self.dm is not None:
+                self.dm.zero_loop()
+                self._dm_dirty = True
 
     def _use_fallback(self, reason: str) -> None:
         if self.fallback is None or self.engine is self.fallback[0]:
@@ -292,27 +252,38 @@ class RtcLoop:
             self.pre = pre
 
     def step(self) -> bool:
-        """Wait for one frame (trigger timeout) and process it; returns False on a timeout.
+        """Wait for one frame (trigger timeout) and process it; returns False when no frame was processed.
 
         Requests submitted meanwhile are applied between the wake and the processing, so they take effect on
-        the very next frame (or at the timeout when no frame comes).
+        the very next frame (or within ``REQUEST_SLICE_S`` when no frame comes).
         """
+        if self.input_lost:
+            return self._wait_for_input()
         cfg = self.cfg
-        r = self.reader
         try:
-            frame = self._next_frame(r, self.raw if self.raw_mode else self.x)
+            frame = self.waiter.wait(self.raw if self.raw_mode else self.x)
         except TimeoutError:
             self.timer.timeouts += 1
             if self.controller.closed:
                 reason = self.safety.check_timeout(cfg.input.trigger_timeout_s)
                 if reason:
                     self.open_loop(reason)
-            self._apply_pending()  # after the check: a loop closed during this wait gets a full timeout
+            self._apply_pending(idle=True)  # after the check: a loop closed during this wait gets a full timeout
+            self._idle_health()
             return False
-        t_wake = _clock_ns(CLOCK_ISIO)
+        except RequestsPending:
+            self._apply_pending(idle=True)
+            return False
+        except StreamError as exc:  # the input broke: writer died mid-write, truncated, re-created unlike itself
+            self._lose_input(str(exc))
+            return False
+        t_wake = clock_ns(CLOCK_ISIO)
         if self._pending or self._next_engine is not None:
             self._apply_pending()
-        self.timer.missed_frames = r.missed_frames
+        r = self.waiter.reader
+        io = self.io
+        dm, st = io.dm, io.streams
+        self.timer.missed_frames = self._missed_base + r.missed_frames
         ctl = self.controller
         engine_ok = True
         if self.raw_mode:
@@ -324,121 +295,135 @@ class RtcLoop:
                     reason = self.safety.check_low_flux(exc.flux)
                     if reason:
                         self.open_loop(reason)
-        t_pre = _clock_ns(CLOCK_ISIO)
+        t_pre = clock_ns(CLOCK_ISIO)
         if engine_ok:
             self.engine.run(self.x, out=self.modeval)
-        t_inf = _clock_ns(CLOCK_ISIO)
+        t_inf = clock_ns(CLOCK_ISIO)
         if engine_ok:
-            reason = self.safety.nonfinite(self.modeval)
+            reason = self.safety.check_output(sq_norm(self.modeval))
             if reason is not None:
                 engine_ok = False  # never integrate NaN, nor write it to a stream
                 if ctl.closed:
                     self.open_loop(reason)
                 self._use_fallback(reason)
             elif ctl.update(self.modeval):
-                self.dm.set_loop_command(self.m2c, ctl.cmd)
-                n_sat = self.dm.saturated(cfg.dm.stroke_um)
-                # check_frame() minus its NaN/Inf test, which nonfinite() just did
-                reason = self.safety.check_limits(ctl.last_clipped, n_sat, self.timer.consecutive_overruns)
+                dm.set_loop_command(self.m2c, ctl.cmd)
+                n_sat = dm.saturated(cfg.dm.stroke_um)
+                reason = self.safety.check_limits(ctl.last_clipped, n_sat, self.timer.over_budget_streak)
+                if reason is None and self._div_on:
+                    reason = self.safety.check_divergence(ctl.cmd)
                 if reason is not None:
                     self.open_loop(reason)
-        t_ctl = _clock_ns(CLOCK_ISIO)
-        src = self.streams["input"]
-        trigger = (src.inode, frame.cnt0, r.sem_index, t_wake)
-        self.dm.post(frame.atime_ns, trigger)
-        t_post = _clock_ns(CLOCK_ISIO)
+        t_ctl = clock_ns(CLOCK_ISIO)
+        trigger = (r.stream.inode, frame.cnt0, r.sem_index, t_wake)
+        dm.post(frame.atime_ns, trigger)
+        t_post = clock_ns(CLOCK_ISIO)
+        self._dm_dirty = False  # this frame's posts carry any zeroing
         # secondary outputs after the DM: they are not on the frame -> DM latency path
-        self.dm.post_loop_channel(frame.atime_ns, trigger)
+        dm.post_loop_channel(frame.atime_ns, trigger)
         if engine_ok:
-            self.streams["modeval"].write(self.modeval, atime=frame.atime_ns, trigger=trigger)
-        self.streams["modecmd"].write(ctl.cmd, atime=frame.atime_ns, trigger=trigger)
+            st["modeval"].write(self.modeval, atime=frame.atime_ns, trigger=trigger)
+        st["modecmd"].write(ctl.cmd, atime=frame.atime_ns, trigger=trigger)
         dec = cfg.outputs.wfsim_decimation
         if dec and self.timer.frames % dec == 0:
-            self.streams["wfsim"].write(self.x, atime=frame.atime_ns, trigger=trigger)
-        t_aux = _clock_ns(CLOCK_ISIO)
-        if self._spin_ns:
-            self._timed(frame)
+            st["wfsim"].write(self.x, atime=frame.atime_ns, trigger=trigger)
+        t_aux = clock_ns(CLOCK_ISIO)
+        if self.waiter.spin_ns:
+            self.waiter.learn(frame)
         wt = frame.writetime_ns
         period = t_wake - self._last_wake if self._last_wake else 0
         self._last_wake = t_wake
-        self.timer.record(t_wake - wt, t_pre - t_wake, t_inf - t_pre, t_ctl - t_inf, t_post - t_ctl,
-                          t_aux - t_post, t_post - wt, period)
-        timing = self.streams.get("timing")
+        stages = (t_wake - wt, t_pre - t_wake, t_inf - t_pre, t_ctl - t_inf, t_post - t_ctl, t_aux - t_post,
+                  t_post - wt, period)
+        self.timer.record(*stages)
+        timing = st.get("timing")
         if timing is not None:  # this frame's stage times, for the recorder (off the latency path)
-            tv = self.timing_us
-            tv[:] = (t_wake - wt, t_pre - t_wake, t_inf - t_pre, t_ctl - t_inf, t_post - t_ctl, t_aux - t_post,
-                     t_post - wt, period)  # one store: ns -> float32 as eight item stores would round them
-            tv *= 1e-3
-            timing.write(tv, atime=frame.atime_ns, trigger=trigger)
+            timing.write(stage_times_us(self.timing_us, stages), atime=frame.atime_ns, trigger=trigger)
         self.last_cnt0 = frame.cnt0
-        if self.snapshot_request:
-            self.snapshot_request = False
-            self.frame_done.set()
+        if self._snapshot_request:
+            self._snapshot_request = False
+            self._frame_done.set()
+        if t_aux >= self._next_health_ns:  # a few stat() calls, twice a second, after the frame's writes
+            self._check_streams(t_aux)
         return True
 
-    def _next_frame(self, r, out: np.ndarray):
-        """Wait for the next input frame: on the semaphore, or (``input.spin_us``) block, then poll ``cnt0``.
+    # ------------------------------------------------------------------ streams: health, a lost input
+    def _check_streams(self, now: int) -> None:
+        self._next_health_ns = now + int(HEALTH_PERIOD_S * 1e9)
+        if self.io.check_outputs():
+            self.emit("event", kind="streams_reopened")
 
-        The camera's period and frame grid are learnt by :meth:`_timed`, which :meth:`step` calls after the DM
-        post (off the frame -> DM path)."""
-        timeout = self.cfg.input.trigger_timeout_s
-        spin_ns, period = self._spin_ns, self._period_ns
-        if not spin_ns or not period:  # semaphore wait, or still learning the camera's period
-            return r.read(out=out, timeout=timeout)
-        if spin_ns >= period:  # never block: the CPU is the loop's
-            try:
-                return r.poll(timeout, out)
-            except TimeoutError:
-                self._period_ns = 0  # the camera stopped: learn its period again
-                raise
-        due = self._grid_ns + period
-        block_s = (due - spin_ns - time.clock_gettime_ns(CLOCK_ISIO)) * 1e-9
-        if block_s > 0:
-            # a plain sleep, not a timed semaphore wait: its timeout path (health check, message, exception)
-            # costs ~20 µs right when the frame is due; a frame earlier than the grid is picked up at the end
-            time.sleep(block_s)
-        try:
-            return r.poll(3 * spin_ns * 1e-9, out)  # lets other threads have the GIL while polling
-        except TimeoutError:
-            return r.read(out=out, timeout=timeout)  # late or lost: back to the semaphore
+    def _idle_health(self) -> None:
+        now = clock_ns(CLOCK_ISIO)
+        if now >= self._next_health_ns:
+            self._check_streams(now)
 
-    def _timed(self, frame):
-        """Track the camera's frame grid (for the spin wait) from the frames' write times and counters.
+    def _lose_input(self, why: str) -> None:
+        """The input stream is unusable: open the loop (DM per ``on_trip``, posted now), wait for it to return."""
+        self.input_lost = why
+        log.error("input stream %r lost: %s; the loop opens and waits for the stream to come back",
+                  self.cfg.input.stream, why)
+        self.emit("event", kind="input_lost", reason=why)
+        self.io.drop_input()
+        if self.controller.closed:
+            self.open_loop(f"input stream lost: {why}")
+        self._apply_pending()
+        self._post_idle()  # the zeroed channel (on_trip = "zero") reaches the DM now
+        self.errors += 1
+        now = time.monotonic()
+        self._input_next_try = now + HEALTH_PERIOD_S
+        self._input_next_reminder = now + INPUT_REMINDER_S
 
-        The period is a running mean of the intervals divided by the ``cnt0`` step (so frames the loop missed
-        do not stretch it: a longer period would make the loop sleep past the next frame and miss more); the
-        grid follows the earliest arrivals (a late frame does not move the next frame's due time, an early
-        one pulls the grid back), so a camera on a fixed schedule is predicted even when some frames are late.
-        """
-        wt, c = frame.writetime_ns, frame.cnt0
-        n = c - self._last_grid_cnt0
-        if self._last_writetime and n > 0:
-            dt = (wt - self._last_writetime) // n
-            if 0 < dt < 1_000_000_000:
-                self._period_ns = dt if not self._period_ns else (self._period_ns * 15 + dt) // 16
+    def _wait_for_input(self) -> bool:
+        """One idle slice while the input is lost: requests, a reopen attempt at a low rate, a rare reminder."""
+        time.sleep(REQUEST_SLICE_S)
+        self._apply_pending(idle=True)
+        self._idle_health()
+        now = time.monotonic()
+        if now < self._input_next_try:
+            return False
+        self._input_next_try = now + HEALTH_PERIOD_S
+        why = self.io.reopen_input()
+        if not why:
+            r = self.io.reader
+            if self.raw_mode and (self.raw.shape, self.raw.dtype) != (r.shape, r.dtype):
+                self.raw = np.zeros(r.shape, r.dtype)
+            self._missed_base = self.timer.missed_frames
+            self.waiter.reader = r
+            self.waiter.forget()
+            log.warning("input stream %r is back (inode %d); the loop stays open until `rtc ctl loop on`",
+                        self.cfg.input.stream, r.stream.inode)
+            self.emit("event", kind="input_back")
+            self.input_lost = ""
+        elif now >= self._input_next_reminder:
+            self._input_next_reminder = now + INPUT_REMINDER_S
+            log.warning("input stream %r still lost: %s", self.cfg.input.stream, why)
+        return False
+
+    # ------------------------------------------------------------------ running
+    def _log_error(self, text: str, exc: BaseException | None = None) -> None:
+        """Log a frame error: in full the first time, then one line at most every INPUT_REMINDER_S per message."""
+        now = time.monotonic()
+        last = self._error_log.get(text)
+        if last is None:
+            log.error("%s", text, exc_info=exc)
+        elif now - last >= INPUT_REMINDER_S:
+            log.error("%s (again)", text)
         else:
-            n = 1
-        self._last_writetime, self._last_grid_cnt0 = wt, c
-        period = self._period_ns
-        grid = self._grid_ns + n * period if self._grid_ns else wt
-        self._grid_ns = wt if wt < grid or wt - grid > 4 * period else grid + (wt - grid) // 16
-        return frame
-
-    def _post_after_error(self) -> None:
-        # keep the once-per-frame DM post a lockstep simulator waits on, even for a failed frame
-        try:
-            self.dm.post()
-        except StreamError:
-            log.exception("DM post after a failed frame failed too")
+            return
+        if len(self._error_log) > 100:
+            self._error_log.clear()
+        self._error_log[text] = now
 
     def run(self, stop: threading.Event | None = None, max_frames: int | None = None,
             on_boundary: Callable[[], None] | None = None) -> None:
-        """Step until ``stop`` is set, :attr:`stop_requested` becomes true or ``max_frames`` were processed.
+        """Step until ``stop`` is set, :meth:`request_stop` was called or ``max_frames`` were processed.
 
-        ``on_boundary`` (e.g. the systemd watchdog) is called after every step, frame or timeout.
+        ``on_boundary`` (e.g. the systemd watchdog) is called after every step, frame or not.
         """
-        if self.dm is None:
+        if self.io is None:
             self.open_streams()
+        self._stop_event = stop
         self.state = "ACTIVE"
         if self.cfg.controller.loop_on_at_start:
             self.controller.loop_on()
@@ -451,11 +436,12 @@ class RtcLoop:
                     continue  # a signal during the wait: the stop flag is checked next
                 except (StreamError, EngineError, ValueError, FloatingPointError) as exc:
                     # the one broad catch, at the frame boundary: log, open the loop, carry on
-                    self.errors += 1
-                    log.exception("frame failed: %s", exc)
+                    self._log_error(f"frame failed: {type(exc).__name__}: {exc}", exc)
                     if self.controller.closed:
                         self.open_loop(f"frame error: {type(exc).__name__}: {exc}")
-                    self._post_after_error()
+                    # the once-per-frame post a lockstep simulator waits on, and the zeroed loop channel
+                    self._post_idle()
+                    self.errors += 1  # last: whoever waits for the count sees the trip and the posts done
                 if on_boundary is not None:
                     on_boundary()
                 if max_frames is not None and self.timer.frames - n0 >= max_frames:
@@ -464,7 +450,7 @@ class RtcLoop:
             self.state = "CRASHED"
             raise
         self.state = "STOPPED"
-        self._apply_pending()
+        self._apply_pending(idle=True)
 
     def shutdown(self) -> None:
         """End cleanly: DM loop channel to flat (or hold), post it, close every stream (write flags stay 0)."""
@@ -473,16 +459,14 @@ class RtcLoop:
             if self.cfg.dm.on_exit == "flat":
                 self.controller.zero()
                 self.dm.zero_loop()
-            self.dm.post()
-            self.dm.post_loop_channel()
-            self.streams["modecmd"].write(self.controller.cmd)
+            try:
+                self.dm.post_all()
+                self.streams["modecmd"].write(self.controller.cmd)
+            except StreamError as exc:
+                log.error("DM post at exit failed: %s", exc)
             log.info("DM %s at exit (dm.on_exit = %s)", "flat" if self.cfg.dm.on_exit == "flat" else "held",
                      self.cfg.dm.on_exit)
-        if self.reader is not None:
-            self.reader.close()
-            self.reader = None
-        for s in self.streams.values():
-            s.close()
-        self.streams.clear()
-        self.dm = None
+        if self.io is not None:
+            self.io.close()
+            self.io = None
         self.state = "STOPPED"

@@ -70,10 +70,22 @@ class ParamSpec:
         if isinstance(value, (bool, int, float, str, bytes)) or value is None:
             raise ParamError(f"{self.name}: expected an array of shape {self.shape}, got "
                              f"{type(value).__name__} {value!r:.40}")
+        if isinstance(value, np.ndarray) and value.shape != self.shape:  # before any conversion of a big array
+            raise ParamError(f"{self.name}: expected shape {self.shape}, got {value.shape}")
+        if isinstance(value, (list, tuple)):  # element types first: numpy would build str/object arrays of them
+            bad = _first_non_number(value)
+            if bad is not None:
+                raise ParamError(f"{self.name}: expected real numbers of shape {self.shape}, got a non-numeric "
+                                 f"element ({type(bad).__name__} {bad!r:.20})")
         try:
-            arr = np.asarray(value, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise ParamError(f"{self.name}: expected numbers of shape {self.shape}, got a non-numeric array") from None
+            raw = value if isinstance(value, np.ndarray) else np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError):  # ragged nested lists
+            raise ParamError(f"{self.name}: expected numbers of shape {self.shape}, got a ragged list") from None
+        if raw.dtype.kind not in "iuf":  # complex would lose its imaginary part, bool/str/object are no numbers
+            what = "complex" if raw.dtype.kind == "c" else "non-numeric"
+            raise ParamError(f"{self.name}: expected real numbers of shape {self.shape}, got a {what} array "
+                             f"({raw.dtype})")
+        arr = raw.astype(np.float64, copy=False)
         if arr.shape != self.shape:
             raise ParamError(f"{self.name}: expected shape {self.shape}, got {arr.shape}")
         if not np.all(np.isfinite(arr)):
@@ -96,6 +108,24 @@ class ParamSpec:
         """Plain-dict description for ``rtc ctl params``."""
         return {"name": self.name, "kind": self.kind, "lo": self.lo, "hi": self.hi, "shape": list(self.shape),
                 "unit": self.unit, "doc": self.doc}
+
+
+_NUMBER_TYPES = (int, float, np.integer, np.floating)
+_PLAIN = {int, float}
+
+
+def _first_non_number(values) -> object | None:
+    """The first element of a (nested) list that is not a real number (bools are not), or None."""
+    if set(map(type, values)) <= _PLAIN:  # the common case, at C speed: a flat list of Python numbers
+        return None
+    for v in values:
+        if isinstance(v, (list, tuple)):
+            bad = _first_non_number(v)
+            if bad is not None:
+                return bad
+        elif isinstance(v, bool) or not isinstance(v, _NUMBER_TYPES):
+            return v
+    return None
 
 
 class ParamTable:

@@ -1,7 +1,9 @@
 """systemd notifications (``Type=notify``): READY, WATCHDOG, STATUS, STOPPING, as datagrams on $NOTIFY_SOCKET.
 
 Chain: ``rtc run`` sends READY=1 once the loop's streams are open, then WATCHDOG=1 from the loop thread at
-half the ``WatchdogSec`` interval (so a stuck loop is restarted by systemd). No dependency: the protocol is one
+half the ``WatchdogSec`` interval (so a stuck loop is restarted by systemd). Health checks added with
+:meth:`Notifier.add_check` (the control thread's :meth:`~rtc.daemon.server.ControlServer.health`) withhold
+WATCHDOG=1 while they report a problem, so a daemon whose control thread died is restarted too. No dependency: the protocol is one
 ``AF_UNIX`` datagram per message; an address starting with ``@`` is in the abstract namespace.
 Without $NOTIFY_SOCKET (not under systemd) every call is a cheap no-op.
 """
@@ -12,6 +14,7 @@ import logging
 import os
 import socket
 import time
+from typing import Callable
 
 __all__ = ["Notifier"]
 
@@ -39,6 +42,8 @@ class Notifier:
             watchdog_usec = int(usec) if usec.isdigit() and (not pid or pid == str(os.getpid())) else 0
         self.watchdog_s = watchdog_usec / 1e6
         self._next_watchdog = 0.0
+        self._checks: list[Callable[[], str | None]] = []
+        self.withheld = ""  # why WATCHDOG=1 is being withheld ('' while healthy)
         self._sock = None
         if self.address:
             self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
@@ -71,14 +76,32 @@ class Notifier:
         """STOPPING=1."""
         return self.notify("STOPPING=1")
 
+    def add_check(self, check: Callable[[], str | None]) -> None:
+        """Withhold WATCHDOG=1 while ``check()`` returns a reason (a string); None means healthy."""
+        self._checks.append(check)
+
     def watchdog(self) -> None:
-        """WATCHDOG=1 if half the interval has passed since the last one (cheap to call every frame)."""
+        """WATCHDOG=1 if half the interval has passed since the last one and every check passes (cheap to call
+        every frame: the checks run only when one is due). A failing check is logged once, with STATUS=."""
         if not self.watchdog_s:
             return
         now = time.monotonic()
-        if now >= self._next_watchdog:
-            self._next_watchdog = now + self.watchdog_s / 2
-            self.notify("WATCHDOG=1")
+        if now < self._next_watchdog:
+            return
+        self._next_watchdog = now + self.watchdog_s / 2
+        for check in self._checks:
+            reason = check()
+            if reason:
+                if reason.split(" (")[0] != self.withheld.split(" (")[0]:
+                    log.error("watchdog withheld: %s; systemd restarts the service within WatchdogSec (%g s)",
+                              reason, self.watchdog_s)
+                    self.notify(f"STATUS=watchdog withheld: {reason}")
+                self.withheld = reason
+                return
+        if self.withheld:
+            log.warning("watchdog resumed: the earlier problem (%s) is gone", self.withheld)
+            self.withheld = ""
+        self.notify("WATCHDOG=1")
 
     def close(self) -> None:
         """Close the socket."""

@@ -12,6 +12,11 @@ Stages, in ns, per processed frame:
 - ``aux``: the secondary outputs written after the DM (modeval, modecmd, loop channel, wfsim);
 - ``total``: frame ``writetime`` -> DM stream posted (end-to-end frame -> DM latency);
 - ``period``: wake-to-wake interval.
+
+A frame is *over budget* when its busy time (``preprocess + inference + control + post + aux``: the CPU work
+between the wake and the end of the secondary writes) exceeds ``safety.overrun_us``; the loop counts those
+frames (``over_budget``) and their current streak (``over_budget_streak``, which the sustained-overrun interlock
+reads). The per-frame stores are :func:`rtc.daemon.fastpath.record_stages`.
 """
 
 from __future__ import annotations
@@ -19,6 +24,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from rtc.daemon import fastpath
 
 __all__ = ["STAGES", "StageStatistics", "LoopStatistics", "LoopTimer", "stage_statistics"]
 
@@ -57,8 +64,8 @@ class LoopStatistics:
     """Input frames the loop never saw (``cnt0`` gaps reported by the reader)."""
     timeouts: int
     """Trigger waits that ended without a frame."""
-    overruns: int
-    """Frames whose processing (wake -> post) exceeded the overrun budget."""
+    over_budget: int
+    """Frames whose busy time (wake -> end of the secondary writes) exceeded ``safety.overrun_us``."""
     window: int
     """Frames in the statistics ring the percentiles are computed over."""
     rate_hz: float
@@ -69,7 +76,7 @@ class LoopStatistics:
     def as_dict(self) -> dict:
         """Plain dict (JSON/msgpack friendly)."""
         return {"frames": self.frames, "missed_frames": self.missed_frames, "timeouts": self.timeouts,
-                "overruns": self.overruns, "window": self.window, "rate_hz": self.rate_hz,
+                "over_budget": self.over_budget, "window": self.window, "rate_hz": self.rate_hz,
                 "stages": {k: v.as_dict() for k, v in self.stages.items()}}
 
 
@@ -85,8 +92,8 @@ def _percentile(sorted_values: np.ndarray, q: float) -> float:
 def stage_statistics(values_ns: np.ndarray) -> StageStatistics:
     """Percentiles (µs) of an array of durations in ns; zeros when empty.
 
-    One sort and four lookups: the control thread computes these while holding the GIL, which the loop
-    thread needs back at every stage; ``np.percentile`` took ~150 µs per stage on 1000 values here.
+    One sort and four lookups (the same values as ``np.percentile``'s default, at a fraction of its cost): the
+    control thread computes these while holding the GIL, which the loop thread needs back at every stage.
     """
     if values_ns.size == 0:
         return StageStatistics(0.0, 0.0, 0.0, 0.0, 0.0)
@@ -102,52 +109,31 @@ class LoopTimer:
     ----------
     ring_size : int
         Frames kept for the percentiles (the window of :meth:`statistics`).
-    overrun_ns : int
-        Processing budget per frame, ns (wake -> aux end); 0 disables overrun counting.
+    busy_budget_ns : int
+        Busy-time budget per frame, ns (wake -> end of the secondary writes); 0: no frame is over budget.
     """
 
-    def __init__(self, ring_size: int = 16384, overrun_ns: int = 0) -> None:
+    record = fastpath.record_stages
+    """``record(wake, preprocess, inference, control, post, aux, total, period) -> bool``: store one frame's stage
+    durations (ns); returns whether the frame was over the busy budget (see :func:`fastpath.record_stages`)."""
+
+    def __init__(self, ring_size: int = 16384, busy_budget_ns: int = 0) -> None:
         if ring_size < 1:
             raise ValueError(f"ring_size must be >= 1, got {ring_size}")
         self.ring = np.zeros((len(STAGES), int(ring_size)), np.int64)
         self.size = int(ring_size)
-        # the same memory as a flat memoryview: an item store costs ~40 ns there, ~120 ns as ring[k, i]
-        self._flat = memoryview(self.ring.reshape(-1))
-        self._offsets = tuple(k * self.size for k in range(len(STAGES)))
-        self.overrun_ns = int(overrun_ns)
+        self._flat, self._offsets = fastpath.flat_ring(self.ring)  # for record_stages
+        self.busy_budget_ns = int(busy_budget_ns)
         self.frames = 0
         self.missed_frames = 0
         self.timeouts = 0
-        self.overruns = 0
-        self.consecutive_overruns = 0
-
-    def record(self, wake: int, preprocess: int, inference: int, control: int, post: int, aux: int,
-               total: int, period: int) -> bool:
-        """Store one frame's stage durations (ns); returns whether this frame overran the budget."""
-        i = self.frames % self.size
-        r = self._flat
-        o0, o1, o2, o3, o4, o5, o6, o7 = self._offsets
-        r[o0 + i] = wake
-        r[o1 + i] = preprocess
-        r[o2 + i] = inference
-        r[o3 + i] = control
-        r[o4 + i] = post
-        r[o5 + i] = aux
-        r[o6 + i] = total
-        r[o7 + i] = period
-        self.frames += 1
-        busy = preprocess + inference + control + post + aux
-        if self.overrun_ns and busy > self.overrun_ns:
-            self.overruns += 1
-            self.consecutive_overruns += 1
-            return True
-        self.consecutive_overruns = 0
-        return False
+        self.over_budget = 0
+        self.over_budget_streak = 0
 
     def reset(self) -> None:
         """Forget the window and the counters (e.g. after warm-up)."""
         self.ring[:] = 0
-        self.frames = self.missed_frames = self.timeouts = self.overruns = self.consecutive_overruns = 0
+        self.frames = self.missed_frames = self.timeouts = self.over_budget = self.over_budget_streak = 0
 
     def window(self, stage: str, last: int | None = None) -> np.ndarray:
         """Copy of the ring's values of ``stage`` (ns), in ring order; ``last``: only the newest that many."""
@@ -178,5 +164,5 @@ class LoopTimer:
         period = stages["period"].median_us
         return LoopStatistics(
             frames=self.frames, missed_frames=self.missed_frames, timeouts=self.timeouts,
-            overruns=self.overruns, window=min(self.frames, self.size, last or self.size),
+            over_budget=self.over_budget, window=min(self.frames, self.size, last or self.size),
             rate_hz=1e6 / period if period > 0 else 0.0, stages=stages)

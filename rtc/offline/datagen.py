@@ -22,7 +22,7 @@ import multiprocessing as mp
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -265,9 +265,9 @@ def _chunk_valid(directory: Path, index: int) -> bool:
     return h.hexdigest() == record.get("sha256")
 
 
-def _pending(directory: Path, n_chunks: int) -> list[int]:
+def _pending(directory: Path, indices: Sequence[int]) -> list[int]:
     todo = []
-    for i in range(n_chunks):
+    for i in indices:
         if not _chunk_valid(directory, i):
             (directory / f"chunk_{i:05d}.json").unlink(missing_ok=True)  # incomplete or corrupt: regenerate
             todo.append(i)
@@ -304,7 +304,8 @@ def generate_dataset(
     overwrite: bool = False,
     progress: bool = True,
     bench_factory: BenchFactory | None = None,
-) -> dict[str, Any]:
+    chunk_indices: Sequence[int] | None = None,
+) -> dict[str, Any] | None:
     """Generate (or resume) a simulated training set in ``out_dir``.
 
     Parameters
@@ -326,11 +327,15 @@ def generate_dataset(
         Show the progress bar on stderr.
     bench_factory : callable, optional
         Builds the bench in each process; default :func:`sim_bench` (tests pass a fake).
+    chunk_indices : sequence of int, optional
+        Check and make only these chunks (one rank's share under torchrun) and return None without writing
+        the manifest; default every chunk, then the manifest.
 
     Returns
     -------
-    dict
-        The manifest (``hash`` is the training-data hash; ``preprocess`` holds the constants).
+    dict or None
+        The manifest (``hash`` is the training-data hash; ``preprocess`` holds the constants); None when
+        ``chunk_indices`` is given.
 
     Raises
     ------
@@ -344,9 +349,12 @@ def generate_dataset(
     sensor = drawer.sensor
     description = _generator_description(sim, sim_overrides, cfg, sensor)
     _check_description(out, description, overwrite)
-    todo = _pending(out, cfg.n_chunks)
-    if len(todo) < cfg.n_chunks:
-        log.info("%s: resuming, %d of %d chunks already valid", out, cfg.n_chunks - len(todo), cfg.n_chunks)
+    indices = range(cfg.n_chunks) if chunk_indices is None else chunk_indices
+    if any(not 0 <= i < cfg.n_chunks for i in indices):
+        raise DatagenError(f"chunk_indices {list(indices)} outside 0..{cfg.n_chunks - 1}")
+    todo = _pending(out, indices)
+    if len(todo) < len(indices):
+        log.info("%s: resuming, %d of %d chunks already valid", out, len(indices) - len(todo), len(indices))
     bar = Progress(sum(cfg.chunk_len(i) for i in todo), f"datagen {out.name}", "samples", enabled=progress)
     if todo and workers > 1:
         ctx = mp.get_context("spawn")
@@ -362,6 +370,8 @@ def generate_dataset(
         finally:
             _WORKER.clear()
     bar.close()
+    if chunk_indices is not None:
+        return None
     header = _header(description, sensor, basis_id_of(sensor.bench, sim), drawer.freqs_cpp)
     return _finalize(out, header, cfg.n_chunks)
 

@@ -4,6 +4,8 @@ Where it sits: loaded by ``rtc train`` (:mod:`rtc.cli.train`) and handed to :fun
 Sections: ``[sim]`` the simulated bench, ``[data]`` (:class:`rtc.offline.datagen.DatagenConfig`),
 ``[calibration]``, ``[model]``, ``[train]`` (:class:`engines.training.trainer.TrainConfig`) and ``[export]``.
 ``--set train.epochs=2`` overrides one dotted key; unknown keys and bad values are errors naming the key.
+The same file drives a torchrun job: ``train.batch_size`` is the global batch, ``workers`` and ``train.threads``
+are per rank, ``train.device`` picks CPU or the rank's GPU (see :mod:`engines.training.distributed`).
 """
 
 from __future__ import annotations
@@ -79,7 +81,7 @@ class TrainRunConfig:
     out_dir: str = "runs/train_small"
     """Run directory (data, checkpoints, export, summary)."""
     workers: int = field(default=2, metadata=bounds(1, 256))
-    """Data-generation processes."""
+    """Data-generation processes (per rank under torchrun: N ranks run N x workers)."""
     sim: SimSection = field(default_factory=SimSection)
     data: DatagenConfig = field(default_factory=DatagenConfig)
     calibration: CalibrationSection = field(default_factory=CalibrationSection)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rtc.daemon.dmcomb import DmCombiner, load_m2c, modes_to_dm, sum_channels
+from rtc.daemon.dmcomb import DmCombiner, load_m2c, sum_channels
 from rtc.errors import DaemonConfigError
 
 
@@ -21,15 +21,6 @@ class FakeStream:
         self.array[...] = data
         self.cnt0 += 1
         self.writes.append((atime, trigger))
-
-
-def test_modes_to_dm_is_m2c_times_command():
-    rng = np.random.default_rng(1)
-    m2c = rng.standard_normal((9, 4)).astype(np.float32)
-    cmd = rng.standard_normal(4).astype(np.float32)
-    out = np.zeros((3, 3), np.float32)
-    modes_to_dm(m2c, cmd, out)
-    np.testing.assert_allclose(out.ravel(), m2c @ cmd, rtol=1e-5)
 
 
 def test_sum_channels():

@@ -15,35 +15,6 @@ from streams import Stream
 from tests._util import wait_until as _wait
 
 
-@pytest.fixture
-def running(loop_config, camera, kit):
-    """Start a loop thread on a fresh config; yields (loop, cam, names, post(frame) -> cnt0)."""
-    started = []
-
-    def start(**sections):
-        path, names = loop_config(**sections)
-        cam = camera(names["cam"])
-        loop = RtcLoop(load_loop_config(path))
-        loop.open_streams()
-        stop = threading.Event()
-        th = threading.Thread(target=loop.run, kwargs={"stop": stop}, daemon=True)
-        th.start()
-        started.append((loop, stop, th))
-        assert _wait(lambda: loop.state == "ACTIVE")
-
-        def post(frame=None):
-            n = loop.timer.frames
-            cam.write(kit.reference_raw if frame is None else frame)
-            assert _wait(lambda: loop.timer.frames > n), "loop did not process the frame"
-        return loop, cam, names, post
-
-    yield start
-    for loop, stop, th in started:
-        stop.set()
-        th.join(5)
-        loop.shutdown()
-
-
 def test_frames_produce_stamped_outputs_and_dm_posts_even_open(running, kit):
     loop, cam, names, post = running()
     dm = Stream.open(names["dm"])
@@ -239,7 +210,7 @@ def test_spin_wait_sees_every_frame_in_order_and_learns_the_camera_period(runnin
     assert _wait(lambda: loop.last_cnt0 == first + 60)
     assert loop.reader.missed_frames == 0 and loop.timer.timeouts == 0
     assert modeval.read(timeout=2).trigger_cnt0 == first + 60
-    assert 0.5 * period_s < loop._period_ns * 1e-9 < 2 * period_s
+    assert 0.5 * period_s < loop.waiter.period_ns * 1e-9 < 2 * period_s
     modeval.close()
 
 
@@ -252,35 +223,33 @@ def test_spin_longer_than_the_period_polls_all_the_time_and_sees_every_frame(run
         time.sleep(max(0.0, t0 + k * period_s - time.monotonic()))
         post()
     assert _wait(lambda: loop.last_cnt0 == first + 40)
-    assert loop._spin_ns >= loop._period_ns > 0  # the never-block branch was taken once the period was known
+    assert loop.waiter.spin_ns >= loop.waiter.period_ns > 0  # the never-block branch, once the period was known
     assert loop.reader.missed_frames == 0 and loop.timer.timeouts == 0
 
 
 def test_telemetry_snapshots_wait_for_a_frame_boundary(running, kit):
-    from rtc.daemon.server import ControlServer
-
     loop, cam, names, post = running()
-    server = ControlServer(loop, "inproc://unused-rep", "")  # not started: only its boundary wait is used
     t0 = time.monotonic()
-    assert server._await_frame_boundary(0.05) is False  # no frame: the wait gives up after its timeout
-    assert time.monotonic() - t0 >= 0.05 and not loop.snapshot_request
+    assert loop.wait_frame_boundary(0.05) is False  # no frame: the wait gives up after its timeout
+    assert time.monotonic() - t0 >= 0.05
     n = loop.timer.frames
     th = threading.Thread(target=lambda: (time.sleep(0.02), cam.write(kit.reference_raw)))
     th.start()
-    assert server._await_frame_boundary(2.0) is True  # woken by the frame, after its outputs were written
+    assert loop.wait_frame_boundary(2.0) is True  # woken by the frame, after its outputs were written
     assert loop.timer.frames == n + 1
     th.join()
-    server.stop()
 
 
-def test_missed_frames_do_not_stretch_the_learnt_camera_period(running):
+def test_missed_frames_do_not_stretch_the_learnt_camera_period():
     from types import SimpleNamespace
 
-    loop, *_ = running()  # spin_us 0: the loop thread itself never calls _timed
+    from rtc.daemon.waiter import FrameWaiter
+
+    w = FrameWaiter(None, spin_us=100.0, timeout_s=0.5)
     period = 500_000
     cnt0 = 0
     for k in range(200):
         cnt0 += 3 if k % 2 else 1  # every other read skips two frames (a loop that falls behind)
-        loop._timed(SimpleNamespace(writetime_ns=10**12 + cnt0 * period, cnt0=cnt0))
-    assert abs(loop._period_ns - period) < 1_000
-    assert loop._grid_ns == 10**12 + cnt0 * period  # on the camera's grid, not behind it
+        w.learn(SimpleNamespace(writetime_ns=10**12 + cnt0 * period, cnt0=cnt0))
+    assert abs(w.period_ns - period) < 1_000
+    assert w.grid_ns == 10**12 + cnt0 * period  # on the camera's grid, not behind it

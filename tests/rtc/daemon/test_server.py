@@ -19,10 +19,10 @@ from rtc.daemon.server import ControlServer
 from tests._util import wait_until as _wait
 
 
-@pytest.fixture
-def daemon(loop_config, camera, kit):
-    """Loop thread + control server + a camera thread posting frames at ~200 Hz."""
-    path, names = loop_config()
+def run_daemon(loop_config, camera, kit, **sections):
+    """Generator: loop thread + control server + a camera thread posting frames at ~200 Hz; yields
+    (loop, call, cfg) and stops everything after. ``call.server`` is the ControlServer."""
+    path, names = loop_config(**sections)
     cfg = load_loop_config(path)
     cam = camera(names["cam"])
     loop = RtcLoop(cfg)
@@ -47,6 +47,7 @@ def daemon(loop_config, camera, kit):
     def call(msg, raw=False):
         sock.send(msg if raw else pack(msg))
         return unpack(sock.recv())
+    call.server = server  # for tests that reach into the server (test_control_*.py)
     assert _wait(lambda: loop.timer.frames > 3, 20.0)
     yield loop, call, cfg
     sock.close()
@@ -55,6 +56,12 @@ def daemon(loop_config, camera, kit):
     prod.join(5)
     server.stop()
     loop.shutdown()
+
+
+@pytest.fixture
+def daemon(loop_config, camera, kit):
+    """A running daemon (see :func:`run_daemon`)."""
+    yield from run_daemon(loop_config, camera, kit)
 
 
 @pytest.mark.parametrize("name,value,reason", [

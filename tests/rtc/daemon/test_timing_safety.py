@@ -5,12 +5,13 @@ from __future__ import annotations
 import numpy as np
 
 from rtc.daemon.config import SafetyConfig
+from rtc.daemon.fastpath import sq_norm
 from rtc.daemon.safety import SafetyMonitor
 from rtc.daemon.timing import LoopTimer, stage_statistics
 
 
 def test_statistics_percentiles_and_counters():
-    t = LoopTimer(ring_size=1000, overrun_ns=50_000)
+    t = LoopTimer(ring_size=1000, busy_budget_ns=50_000)
     for i in range(1000):
         t.record(1000, 2000, 3000 + i, 4000, 5000, 0, 100_000 + 1000 * i, 500_000)
     s = t.statistics()
@@ -18,17 +19,17 @@ def test_statistics_percentiles_and_counters():
     assert abs(s.stages["total"].median_us - (100 + 499.5)) < 1e-6
     assert s.stages["total"].max_us == 100 + 999
     assert abs(s.rate_hz - 2000.0) < 1e-6
-    assert s.overruns == 0
+    assert s.over_budget == 0
     assert "stages" in s.as_dict()
 
 
-def test_overruns_count_streaks():
-    t = LoopTimer(ring_size=8, overrun_ns=10_000)
+def test_frames_over_the_busy_budget_are_counted_with_their_streak():
+    t = LoopTimer(ring_size=8, busy_budget_ns=10_000)
     for _ in range(3):
         assert t.record(0, 20_000, 0, 0, 0, 0, 0, 0)
-    assert t.consecutive_overruns == 3 and t.overruns == 3
-    t.record(0, 1, 0, 0, 0, 0, 0, 0)
-    assert t.consecutive_overruns == 0
+    assert t.over_budget_streak == 3 and t.over_budget == 3
+    assert not t.record(50_000, 1, 0, 0, 0, 0, 60_000, 0)  # wake and total are not busy time
+    assert t.over_budget_streak == 0 and t.over_budget == 3
     assert t.statistics().window == 4
 
 
@@ -56,17 +57,18 @@ def test_safety_reasons():
     mon = SafetyMonitor(SafetyConfig(max_modes_at_limit=2, max_saturated=3, overrun_us=100.0, overrun_frames=5),
                         n_modes=10)
     ok = np.zeros(10, np.float32)
-    assert mon.check_frame(ok, 0, 0, 0) is None
     bad = ok.copy()
     bad[3] = np.nan
-    assert "NaN or Inf" in mon.check_frame(bad, 0, 0, 0)
-    assert "3 modes at their limit" in mon.check_frame(ok, 3, 0, 0)
-    assert "DM saturation: 4 actuators" in mon.check_frame(ok, 0, 4, 0)
-    assert "sustained overrun" in mon.check_frame(ok, 0, 0, 5)
+    assert mon.check_output(sq_norm(ok)) is None
+    assert "NaN or Inf" in mon.check_output(sq_norm(bad))
+    assert mon.check_limits(0, 0, 0) is None
+    assert "3 modes at their limit" in mon.check_limits(3, 0, 0)
+    assert "DM saturation: 4 actuators" in mon.check_limits(0, 4, 0)
+    assert "sustained overrun" in mon.check_limits(0, 0, 5)
     assert "trigger timeout (500 ms)" in mon.check_timeout(0.5)
     assert "flux" in mon.check_low_flux(1.0)
     mon.enabled = False
-    assert mon.check_frame(ok, 9, 9, 9) is None
-    assert "NaN" in mon.check_frame(bad, 0, 0, 0)  # never integrate NaN, armed or not
+    assert mon.check_limits(9, 9, 9) is None
+    assert "NaN" in mon.check_output(sq_norm(bad))  # never integrate NaN, armed or not
     mon.record(7, "why")
     assert mon.trips[-1].reason == "why" and mon.trip_count == 1

@@ -1,0 +1,228 @@
+"""The loop API: what other threads (control server, commands, swap, signal handlers) may ask of a running loop.
+
+Chain: :mod:`rtc.daemon.commands` / :mod:`rtc.daemon.server` / :mod:`rtc.daemon.swap` -> these methods of
+:class:`rtc.daemon.loop.RtcLoop` -> a closure queued for the loop thread (applied at the next frame boundary, or
+within :data:`~rtc.daemon.waiter.REQUEST_SLICE_S` when no frame comes), or a copy of the loop's state. Nothing
+outside the loop writes its attributes.
+
+Requests, from any thread (each returns whether it was applied within ``wait`` s; the loop thread
+applies it at the next frame boundary, or within ``REQUEST_SLICE_S`` when no frame comes):
+
+- :meth:`set_param` ``(name, value, wait)``: apply a validated control parameter (slow work done first);
+- :meth:`zero` ``(wait)``: modal command and loop channel to 0, posted to the DM at once;
+- :meth:`run_steps` ``(n, wait)``: close the loop for ``n`` frames, then open it;
+- :meth:`reset_counters` ``(wait)``: zero the limit-hit counters;
+- :meth:`submit` ``(fn, wait)``: run any closure in the loop thread (the primitive under the others);
+- :meth:`hand_over` ``(engine, pre, label)``: publish a checked engine, switched at the next frame boundary;
+- :meth:`request_stop` ``()``: end :meth:`run` at the next boundary (signal handlers).
+
+Reads, from any thread (copies or plain values):
+
+- :meth:`param_value` ``(name)``: a parameter's current value;
+- :meth:`status` / :meth:`telemetry` / :meth:`trips` / :meth:`statistics`: the ``status`` reply, the PUB
+  snapshot, the trip log, the stage statistics;
+- :meth:`wait_frame_boundary` ``(timeout)``: block until the loop finished a frame (then it waits for the
+  next one: the gap where the control thread's work does not compete with it for the GIL);
+- :attr:`model_spec`, :meth:`preprocessor_for` ``(engine)``, :meth:`last_input` ``()``: what a swap checks
+  a new model against and prepares for it;
+- :meth:`emit` ``(topic, **data)``: queue an event for the telemetry socket; :attr:`events` the queue.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import Callable
+
+import numpy as np
+
+from engines import EngineError, Preprocessor
+from rtc.daemon.modelio import build_preprocessor
+from rtc.daemon.timing import STAGES
+from rtc.errors import DaemonConfigError, ParamError
+from streams import now_ns
+
+__all__ = ["LoopApi"]
+
+_CONTROLLER = ("gain", "leak", "mult", "limit", "gain_factors", "leak_factors", "mult_factors", "limit_factors",
+               "zeropoint")
+_PREPROCESS = ("dark", "reference", "image_norm", "flux_min")
+
+
+class LoopApi:
+    """The requests and reads of :class:`rtc.daemon.loop.RtcLoop` (a mixin: the state is the loop's)."""
+
+    def emit(self, topic: str, **data: object) -> None:
+        """Queue an event for the telemetry socket (topics ``param`` and ``event``), stamped with frame and time."""
+        self.events.append((topic, {**data, "frame": self.timer.frames, "t_ns": now_ns()}))
+
+    def submit(self, fn: Callable[[], object], wait: float | None = None) -> bool:
+        """Run ``fn()`` in the loop thread at the next frame boundary; optionally wait ``wait`` s for it.
+
+        Returns whether it ran within ``wait`` (True immediately when not waiting).
+        """
+        done = threading.Event()
+        self._pending.append((fn, done))
+        if self.state != "ACTIVE":
+            self._apply_pending(idle=True)  # no loop thread running: apply here
+        return done.wait(wait) if wait else True
+
+    def _has_requests(self) -> bool:
+        # checked by the waiter between wait slices: requests, a new engine, or a stop end a frameless wait
+        stop = self._stop_event
+        return bool(self._pending) or self._next_engine is not None or self.stop_requested or \
+            (stop is not None and stop.is_set())
+
+    def hand_over(self, engine, pre: Preprocessor | None, label: str) -> None:
+        """Publish a fully prepared engine; the loop switches to it at the next frame boundary."""
+        self._next_engine = (engine, pre, label)
+        if self.state != "ACTIVE":
+            self._apply_pending(idle=True)
+
+    def set_param(self, name: str, value: object, wait: float | None = None) -> bool:
+        """Apply the control parameter ``name`` (already validated by :attr:`params`) at the next boundary.
+
+        A preprocessing parameter rebuilds the preprocessor here, in the caller's thread.
+
+        Raises
+        ------
+        ParamError
+            ``name`` is not settable; the preprocessor cannot be rebuilt with this value.
+        """
+        ctl, safety = self.controller, self.safety
+        if name == "loop":
+            def fn() -> None:
+                (ctl.loop_on if value else ctl.loop_off)()
+                safety.reset_divergence()
+        elif name in _CONTROLLER:
+            def fn() -> None:
+                ctl.set(name, value)
+        elif name in ("safety", "max_modes_at_limit"):
+            def fn() -> None:
+                setattr(safety, "enabled" if name == "safety" else name, value)
+        elif name == "telemetry_hz":
+            def fn() -> None:
+                self.telemetry_hz = value
+        elif name in _PREPROCESS:
+            overrides = {**self.overrides, name: value}
+            try:
+                pre = build_preprocessor(self.cfg, self.engine, overrides) if self.raw_mode else None
+            except (DaemonConfigError, EngineError, ValueError) as exc:
+                raise ParamError(f"{name}: {exc}") from None
+
+            def fn() -> None:
+                self.overrides = overrides
+                if pre is not None:
+                    self.pre = pre
+                if name == "flux_min":
+                    safety.flux_min = value
+        else:
+            raise ParamError(f"{name}: not settable")
+        return self.submit(fn, wait)
+
+    def zero(self, wait: float | None = None) -> bool:
+        """Modal command and loop channel to 0; posted to the DM (sum and loop channel) at once, frames or not."""
+        return self.submit(self._zero_now, wait)
+
+    def _zero_now(self) -> None:
+        self.controller.zero()
+        self.safety.reset_divergence()
+        if self.dm is not None:
+            self.dm.zero_loop()
+            self._dm_dirty = True
+
+    def run_steps(self, n: int, wait: float | None = None) -> bool:
+        """Close the loop for the next ``n`` frames, then open it (ValueError for ``n < 1``)."""
+        if n < 1:
+            raise ValueError(f"step count must be >= 1, got {n}")
+
+        def fn() -> None:
+            self.controller.step(n)
+            self.safety.reset_divergence()
+        return self.submit(fn, wait)
+
+    def reset_counters(self, wait: float | None = None) -> bool:
+        """Zero the per-mode limit-hit counters."""
+        return self.submit(self.controller.reset_counters, wait)
+
+    def request_stop(self) -> None:
+        """End :meth:`run` at the next frame boundary (safe from a signal handler)."""
+        self.stop_requested = True
+
+    # ------------------------------------------------------------------ loop API: reads
+    def param_value(self, name: str) -> object:
+        """Current value of a control parameter (a copy for arrays)."""
+        ctl = self.controller
+        if name == "loop":
+            return ctl.closed
+        if name in _CONTROLLER:
+            v = getattr(ctl, name)
+            return v.copy() if isinstance(v, np.ndarray) else v
+        if name in ("safety", "flux_min", "max_modes_at_limit"):
+            return getattr(self.safety, "enabled" if name == "safety" else name)
+        if name == "telemetry_hz":
+            return self.telemetry_hz
+        if self.pre is None or name not in _PREPROCESS:
+            raise ParamError(f"unknown parameter {name!r}")
+        prm = self.pre.params
+        v = getattr(prm, name)
+        return np.zeros(prm.frame_shape, np.float32) if v is None else v
+
+    def statistics(self, stages: tuple[str, ...] = STAGES, last: int | None = None):
+        """The stage statistics (:meth:`rtc.daemon.timing.LoopTimer.statistics`)."""
+        return self.timer.statistics(stages, last)
+
+    def trips(self) -> list[dict]:
+        """The last trips, oldest first: ``time_s``, ``frame``, ``reason``."""
+        return [t._asdict() for t in list(self.safety.trips)]
+
+    def status(self) -> dict:
+        """The loop's state and counters (the ``status`` reply)."""
+        st = self.timer.statistics(("total",))
+        ctl = self.controller
+        cfg = self.cfg
+        return {
+            "name": cfg.name, "state": self.state, "loop": ctl.closed, "steps_left": ctl.steps_left,
+            "engine": self.engine_label, "provider": getattr(self.engine, "provider", "?"),
+            "n_modes": self.n_modes, "n_act": self.n_act, "input": cfg.input.stream, "input_kind": cfg.input.kind,
+            "input_state": f"lost: {self.input_lost}" if self.input_lost else "ok",
+            "sensor": self.model_spec.sensor,
+            "frames": st.frames, "missed_frames": st.missed_frames, "timeouts": st.timeouts,
+            "over_budget": st.over_budget, "errors": self.errors, "rate_hz": st.rate_hz,
+            "latency_us": st.stages["total"].as_dict(), "last_trip": self.last_trip,
+            "trips": self.safety.trip_count, "safety": self.safety.enabled,
+            "limit_hits_total": int(ctl.limit_hits.sum()),
+        }
+
+    def telemetry(self) -> dict:
+        """The snapshot published on the PUB socket."""
+        st = self.timer.statistics(("total", "inference"), last=1000)
+        ctl = self.controller
+        return {
+            "t": time.time(), "name": self.cfg.name, "state": self.state, "loop": ctl.closed,
+            "frames": st.frames, "missed_frames": st.missed_frames, "rate_hz": st.rate_hz,
+            "latency_us": st.stages["total"].as_dict(), "inference_us": st.stages["inference"].as_dict(),
+            "last_cnt0": self.last_cnt0, "trips": self.safety.trip_count, "last_trip": self.last_trip,
+            "modeval": self.modeval.copy(), "modecmd": ctl.cmd.copy(), "limit_hits": ctl.limit_hits.copy(),
+        }
+
+    def wait_frame_boundary(self, timeout: float) -> bool:
+        """Block until the loop has finished a frame (it then waits for the next one), at most ``timeout`` s.
+
+        A loop without frames (stopped, no camera) just costs the timeout.
+        """
+        self._frame_done.clear()
+        self._snapshot_request = True
+        done = self._frame_done.wait(timeout)
+        self._snapshot_request = False
+        return done
+
+    def preprocessor_for(self, engine) -> Preprocessor | None:
+        """The preprocessor ``engine`` would run with (its metadata + config + run-time overrides); None for
+        preprocessed input. Built in the caller's thread."""
+        return build_preprocessor(self.cfg, engine, dict(self.overrides)) if self.raw_mode else None
+
+    def last_input(self) -> np.ndarray:
+        """A copy of the last preprocessed frame (the engine input)."""
+        return np.array(self.x, np.float32)
+

@@ -1,0 +1,161 @@
+"""One check of a model against the loop, for every way a model gets in: startup, fallback and swap.
+
+Chain: :class:`rtc.daemon.loop.RtcLoop` (startup engine, ``safety.fallback_engine``) and
+:func:`rtc.daemon.swap.prepare_swap` -> :func:`check_model` -> a report, or :class:`ModelCheckError` naming the
+check that failed (the caller turns it into a config error or a refused swap).
+
+Checks, in order:
+
+1. input shape and mode count equal the loop's (the input stream's, the M2C's);
+2. modal basis: the model's ``basis_id`` equals the loop's (the M2C file's, else the startup engine's);
+3. sensor: the model's ``extra["sensor"]`` equals the loop's (``input.sensor``, else the startup engine's); a
+   model that declares none is refused by a loop that knows its sensor;
+4. warm-up: runs on a zero frame (and on the last live frame, for a swap) give finite outputs, the same on
+   repeated runs;
+5. reference outputs: the inputs stored in the model file (:class:`engines.ReferenceOutputs`), or an ``.npz``
+   with ``x``/``y`` given by the operator, reproduce the stored outputs within
+   ``atol + rtol * max|y|`` nm (``atol``: ``engine.swap_atol``; ``rtol``: stored with the reference, by the
+   file's precision). A model file without reference outputs is refused: add them with
+   ``engines.add_reference_outputs(path, x)``.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from engines import EngineError
+from rtc.errors import RtcError
+
+__all__ = ["LoopModelSpec", "ModelCheckError", "check_model", "reference_error"]
+
+log = logging.getLogger(__name__)
+
+
+class ModelCheckError(RtcError):
+    """A model does not fit the loop (shape, basis, sensor), misbehaves (NaN, non-deterministic) or does not
+    reproduce its reference outputs."""
+
+
+@dataclass(frozen=True)
+class LoopModelSpec:
+    """What every model of one loop must match ('' where the loop does not know)."""
+
+    input_shape: tuple[int, int, int]
+    """Engine input (4, P, P)."""
+    n_modes: int
+    """Modes of the M2C."""
+    basis_id: str = ""
+    """Modal basis of the M2C (from its file, else from the startup engine)."""
+    sensor: str = ""
+    """"unmodulated" or "modulated" (``input.sensor``, else the startup engine's metadata)."""
+
+
+def reference_error(engine, x: np.ndarray, y: np.ndarray) -> float:
+    """Max over the pairs of max |engine(x_i) - y_i|, nm (NaN when an output is not finite)."""
+    x = np.asarray(x, np.float32)
+    y = np.asarray(y, np.float32)
+    if x.ndim == 3:
+        x, y = x[None], y.reshape(1, -1)
+    if x.shape[1:] != tuple(engine.input_shape) or y.shape != (x.shape[0], engine.n_modes):
+        raise ModelCheckError(f"reference input/outputs have shapes {x.shape} / {y.shape}, the engine needs "
+                              f"(N, {', '.join(map(str, engine.input_shape))}) / (N, {engine.n_modes})")
+    out = np.empty(engine.n_modes, np.float32)
+    worst = 0.0
+    for xi, yi in zip(x, y):
+        engine.run(np.ascontiguousarray(xi), out=out)
+        err = float(np.max(np.abs(out - yi))) if out.size else 0.0
+        if not np.isfinite(err):
+            return float("nan")
+        worst = max(worst, err)
+    return worst
+
+
+def _load_reference(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    try:
+        with np.load(path) as z:
+            return np.asarray(z["x"], np.float32), np.asarray(z["y"], np.float32)
+    except (OSError, KeyError, ValueError) as exc:
+        raise ModelCheckError(f"reference input/outputs {path} unreadable ({exc}); give an .npz with 'x' and "
+                              "'y'") from None
+
+
+def check_model(engine, spec: LoopModelSpec, *, label: str, atol: float, warmup: int = 0,
+                live_x: np.ndarray | None = None, reference: str | Path | None = None) -> dict:
+    """Check ``engine`` against the loop; returns the report, or raises :class:`ModelCheckError`.
+
+    Parameters
+    ----------
+    engine : Engine
+        The loaded model.
+    spec : LoopModelSpec
+        What the loop needs.
+    label : str
+        The model's name in messages (its path).
+    atol : float
+        Absolute tolerance of the reference check, nm.
+    warmup : int
+        Warm-up runs, split over the warm-up inputs.
+    live_x : float32 (4, P, P), optional
+        The loop's last preprocessed frame (swaps: the model must also behave on the live input).
+    reference : str or Path, optional
+        ``.npz`` with reference ``x``/``y`` to use instead of the ones stored in the model file.
+
+    Returns
+    -------
+    dict
+        ``path``, ``provider``, ``precision``, ``basis_id``, ``sensor``, ``reference`` (where the reference set
+        came from), ``reference_frames``, ``reference_max_err_nm``, ``reference_tolerance_nm``.
+    """
+    meta = engine.metadata
+    shape, n = tuple(engine.input_shape), int(engine.n_modes)
+    if shape != tuple(spec.input_shape) or n != spec.n_modes:
+        raise ModelCheckError(f"{label} takes {shape} -> {n} modes, the loop needs {tuple(spec.input_shape)} -> "
+                              f"{spec.n_modes} modes")
+    basis = getattr(meta, "basis_id", "") or ""
+    if spec.basis_id and basis and basis != spec.basis_id:
+        raise ModelCheckError(f"{label} uses basis {basis!r}, the loop's M2C is for {spec.basis_id!r}")
+    sensor = getattr(meta, "sensor", "") or ""
+    if spec.sensor and sensor != spec.sensor:
+        why = f"is for the {sensor} pyramid" if sensor else "declares no sensor (metadata extra['sensor'])"
+        raise ModelCheckError(f"{label} {why}, the loop's WFS is {spec.sensor} (input.sensor); use a model of "
+                              f"this sensor, or add it with engines.add_reference_outputs(path, sensor=...)")
+    out = np.empty(n, np.float32)
+    first = np.empty(n, np.float32)
+    inputs = [np.zeros(shape, np.float32)]
+    if live_x is not None:
+        inputs.append(np.ascontiguousarray(live_x, np.float32).copy())
+    try:
+        for k, x in enumerate(inputs):
+            engine.run(x, out=first)
+            for _ in range(max(1, warmup // len(inputs))):
+                engine.run(x, out=out)
+            if not (np.all(np.isfinite(out)) and np.all(np.isfinite(first))):
+                raise ModelCheckError(f"{label} outputs NaN or Inf on {'a zero frame' if k == 0 else 'the live frame'}")
+            if not np.allclose(out, first, rtol=1e-4, atol=1e-3):
+                raise ModelCheckError(f"{label} is not deterministic on {'a zero frame' if k == 0 else 'the live frame'}")
+        if reference:
+            x_ref, y_ref = _load_reference(Path(reference))
+            rtol, source = 0.0, str(reference)
+        elif getattr(meta, "reference", None) is not None:
+            x_ref, y_ref, rtol, source = meta.reference.x, meta.reference.y, meta.reference.rtol, "model file"
+        else:
+            raise ModelCheckError(f"{label} stores no reference outputs, so what it computes cannot be checked; "
+                                  "add them: python -c 'import engines; engines.add_reference_outputs(PATH)' "
+                                  "(or re-export it)")
+        worst = reference_error(engine, x_ref, y_ref)
+    except EngineError as exc:
+        raise ModelCheckError(f"{label} failed on a check input: {exc}") from None
+    tol = float(atol) + float(rtol) * (float(np.max(np.abs(y_ref))) if y_ref.size else 0.0)
+    if not worst <= tol:  # NaN fails too
+        raise ModelCheckError(f"{label}: outputs differ from the reference outputs ({source}) by {worst:.4g} nm "
+                              f"(> {tol:.4g} nm = atol {atol:g} + rtol {rtol:g} x max|y|)")
+    report = {"path": label, "provider": getattr(engine, "provider", "?"),
+              "precision": getattr(engine, "precision_executed", "?"), "basis_id": basis, "sensor": sensor,
+              "reference": source, "reference_frames": int(len(x_ref)), "reference_max_err_nm": worst,
+              "reference_tolerance_nm": tol}
+    log.info("model %s checked: %s", label, {k: v for k, v in report.items() if k != "path"})
+    return report
