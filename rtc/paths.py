@@ -14,6 +14,7 @@ RTC_DIR = Path(__file__).resolve().parent
 CONFIGS_DIR = RTC_DIR / "configs"
 """Shipped loop configs (``small_cnn.toml``, ...) and training configs (``train_small.toml``, ...)."""
 MODELS_DIR = Path(engines.__file__).resolve().parent / "models"
-"""Shipped models: ``<sim>_cnn_fp32.onnx``, ``<sim>_linear_*.npz``, ``<sim>_m2c.npy``, ``<sim>_models.json``."""
+"""Shipped models: ``<sim>_cnn_fp32.onnx``, ``<sim>_linear_*.npz``, ``<sim>_m2c.npz`` (from ``rtc sim m2c``),
+``<sim>_models.json``."""
 SOURCE_ROOT = RTC_DIR.parent
 """The source tree (working directory of the processes the demo starts)."""

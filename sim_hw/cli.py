@@ -23,9 +23,10 @@ log = logging.getLogger(__name__)
 
 def _build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="rtc sim",
+        prog="rtc sim", usage="rtc sim [CONFIG] [options]  |  rtc sim m2c [CONFIG] --out PATH.npz",
         description="Run the simulated MagAO-X bench: writes the camera, science and truth streams and applies "
-                    "the DM stream (created flat if missing).",
+                    "the DM stream (created flat if missing). 'rtc sim m2c CONFIG --out PATH' writes the "
+                    "config's modes-to-command matrix (a loop config's dm.m2c) instead; see rtc sim m2c --help.",
         epilog="environment: MILK_SHM_DIR (stream directory), UPWFS_CACHE_DIR (modal-basis cache), "
                "RTC_LOG_LEVEL. Shipped configs: " + ", ".join(config_names()),
     )
@@ -52,8 +53,54 @@ def _build_parser() -> argparse.ArgumentParser:
 
 
 
+def _build_m2c_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="rtc sim m2c",
+        description="Write the modes-to-command matrix of a simulator config, the file a loop config's dm.m2c "
+                    "names: (n_act*n_act, n_modes) float32, µm of DM surface per nm of modal coefficient, with "
+                    "the basis id the config's models carry (rtc run refuses an M2C of another basis).",
+        epilog="example: rtc sim m2c small --out engines/models/small_m2c.npz (the shipped one). "
+               "environment: UPWFS_CACHE_DIR (modal-basis cache). Shipped configs: " + ", ".join(config_names()))
+    p.add_argument("config", nargs="?", default="small", help="config name or TOML path (default: small)")
+    p.add_argument("--out", required=True, help="output .npz (keys m2c, basis_id, config, n_act)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config value (as for rtc sim; the basis depends on telescope, dm, modes)")
+    return p
+
+
+def m2c_main(argv: list[str]) -> int:
+    """``rtc sim m2c CONFIG --out PATH``; returns 0 ok, 1 failure, 2 usage or config error."""
+    args = _build_m2c_parser().parse_args(argv)
+    if not args.out.endswith(".npz"):
+        print(f"rtc sim m2c: --out {args.out!r} must end in .npz", file=sys.stderr)
+        return 2
+    try:
+        cfg = load_sim_config(args.config, parse_overrides(args.set))
+        from .simbench import build_bench
+
+        modes = build_bench(cfg).modes
+    except ConfigError as exc:
+        print(f"rtc sim m2c: config error: {exc}", file=sys.stderr)
+        return 2
+    import numpy as np
+
+    n_act = modes.dm.n_act
+    try:
+        np.savez(args.out, m2c=modes.m2c.astype(np.float32), basis_id=np.array(modes.basis_id),
+                 config=np.array(cfg.name), n_act=np.array(n_act))
+    except OSError as exc:
+        print(f"rtc sim m2c: cannot write {args.out}: {exc}", file=sys.stderr)
+        return 1
+    print(f"{args.out}: M2C of {cfg.name!r}, {n_act}x{n_act} actuators x {modes.n_modes} modes, "
+          f"basis {modes.basis_id}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``rtc sim``; returns 0 ok, 1 failure, 2 usage."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "m2c":
+        return m2c_main(argv[1:])
     args = _build_parser().parse_args(argv)
     if args.frames is not None and args.frames < 1:
         print("rtc sim: --frames must be >= 1", file=sys.stderr)
@@ -63,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"rtc sim: config error: {exc}", file=sys.stderr)
         return 2
-    from .process import SimProcess   # streams only when actually running
+    from .process import SimProcess  # streams only when actually running
 
     try:
         proc = SimProcess(cfg, clock=args.clock, seed=args.seed, modulated=args.modulated,
@@ -84,6 +131,6 @@ def main(argv: list[str] | None = None) -> int:
         for s, h in old.items():
             signal.signal(s, h)
     log.info("rtc sim: done: %d frames (%.3f s simulated) in %.1f s wall; DM updates %d, timeouts %d, "
-             "overruns %d, late commands %d", stats.frames, stats.sim_s, stats.wall_s, stats.dm_updates,
-             stats.dm_timeouts, stats.overruns, stats.late_commands)
+             "overruns %d, late commands %d, DM stream incidents %d", stats.frames, stats.sim_s, stats.wall_s,
+             stats.dm_updates, stats.dm_timeouts, stats.overruns, stats.late_commands, stats.dm_problems)
     return 0

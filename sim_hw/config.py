@@ -105,7 +105,7 @@ class ModesConfig:
     """Modal basis: Fourier modes on the DM, orthonormalised on the pupil, lowest spatial frequency first."""
 
     kind: str = field(default="fourier", metadata=choices("fourier", "petals+fourier"))
-    n_modes: int = field(default=150, metadata=bounds(1, 20000))
+    n_modes: int = field(default=140, metadata=bounds(1, 20000))   # the default 14x14 DM supports 146
     max_radius_cpp: float = field(default=0.0, metadata=bounds(0.0, 500.0))  # 0 -> n_act / 2 (DM Nyquist)
     reject_tol: float = field(default=0.1, metadata=bounds(1e-6, 0.99))       # drop modes with less new content
     # Tikhonov weight of the DM fit, relative to the most-seen actuator: keeps barely-seen edge actuators small.
@@ -200,6 +200,21 @@ class StreamsConfig:
     truth: str = "simtruth"
     # fast circular buffer of the camera stream: a recorder that falls behind catches up from it
     camera_cbsize: int = field(default=16, metadata=bounds(0, 4096))
+
+    def __post_init__(self):
+        # the streams package's own name rule (letters, digits, _ . + -; no path separators)
+        from streams import StreamValueError, stream_path
+
+        names = {}
+        for key in ("camera", "dm", "science", "truth"):
+            name = getattr(self, key)
+            try:
+                stream_path(name)
+            except StreamValueError as exc:
+                _fail("streams", key, str(exc))
+            if name in names:
+                _fail("streams", key, f"{name!r} is also streams.{names[name]}; every stream needs its own name")
+            names[name] = key
 
 
 @dataclass(frozen=True)

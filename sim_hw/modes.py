@@ -63,6 +63,9 @@ class ModalBasis:
         (N, N) bool pupil mask over which the modes are orthonormal.
     frequencies : ndarray
         (n_modes, 2) the (ky, kx) cycles/pupil of the Fourier candidate each mode started from (nan for petals).
+    basis_id : str
+        Identifier every model and M2C file of this basis carries (``<config>-<kind>-<n_modes>-v1``, set by
+        :class:`~sim_hw.simbench.SimBench`; empty for a basis built on its own).
     """
 
     def __init__(self, m2c: np.ndarray, dm, mask: np.ndarray, frequencies: np.ndarray, kind: str = "fourier"):
@@ -71,6 +74,7 @@ class ModalBasis:
         self.mask = mask
         self.frequencies = frequencies
         self.kind = kind
+        self.basis_id = ""
         self._phase = None
         self._c2m = None
         self._masked = None

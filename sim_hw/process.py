@@ -7,16 +7,23 @@ Streams (names from the config's ``[streams]``):
 
 - camera ``camwfs``  (2P, 2P) float32 raw frames; keywords ``frame``, ``t_sim_s``, ``magnitude``, ``sensor``,
   ``modulation``, ``photons``, ``frame_rate_hz``, ``camera``, ``config``
-- DM ``dm00disp``    (n_act, n_act) float32, um of surface; opened if present (created flat if missing)
+- DM ``dm00disp``    (n_act, n_act) float32, um of surface; opened if present (created flat if missing), read
+  across restarts of its writer (:mod:`sim_hw.dmlink`)
 - science ``camsci`` (image_px, image_px) float32 PSF (unaberrated peak = 1), every ``science.decimation``
   frames; keywords ``frame``, ``strehl``, ``strehl_long``, ``resid_rms_nm``, ``lambda_nm``
 - truth ``simtruth`` (n_modes,) float32 true modal coefficients (nm) of the residual, every frame; keywords
   ``frame``, ``resid_rms_nm``
 
+Restarts: the output streams are reused when a stream of the same shape is there (left by an earlier run, killed
+or not), so a running daemon's and recorder's readers stay attached; the simulator becomes their writer and
+says so once when the previous writer is dead. Everything the config can get wrong is checked before any
+stream is made.
+
 Clocks: ``lockstep`` posts frame k, waits for the DM stream's next update (at most ``timing.dm_timeout_s``, then
 carries on with the last command and counts a timeout) and schedules that command ``loop_delay_frames`` after
 the centre of exposure k; ``realtime`` posts frames on the wall-clock cadence and applies whatever command is
-newest at each frame start, counting overruns.
+newest at each frame start, counting overruns; when it falls more than a frame behind it warns (at most every
+:data:`BEHIND_WARN_S`) and restarts its cadence from now, as a camera drops frames, instead of posting a burst.
 """
 
 from __future__ import annotations
@@ -27,9 +34,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from streams import Stream, StreamNotFoundError, StreamReader, WouldBlock, stream_path
+from streams import Stream, StreamResizedError
 
-from .errors import SimStreamError
+from .dmlink import DmLink
 from .simbench import build_bench
 from .timeline import Timeline
 
@@ -37,6 +44,8 @@ __all__ = ["SimProcess", "RunStats"]
 
 log = logging.getLogger(__name__)
 _SLICE_S = 0.1   # longest uninterrupted wait, so a stop request is noticed quickly
+_RENEW_S = 1.0   # how often the output streams are checked for removal or replacement
+BEHIND_WARN_S = 10.0  # the realtime clock's "falling behind" warning, at most this often
 
 
 @dataclass(frozen=True)
@@ -57,6 +66,8 @@ class RunStats:
     """Wall-clock duration of the run."""
     sim_s: float
     """Simulated time covered."""
+    dm_problems: int = 0
+    """Incidents on the DM stream (writer died mid-write, file truncated or removed, ...), each survived."""
 
 
 class SimProcess:
@@ -92,6 +103,10 @@ class SimProcess:
         self.clock = clock
         self.modulated = cfg.wfs.modulated if modulated is None else bool(modulated)
         self.bench = build_bench(cfg, seed)
+        # everything that can fail on the config, before any stream exists
+        self.bench.wfs(self.modulated)
+        if truth:
+            _ = self.bench.modes  # conftree.ConfigError when the DM cannot make modes.n_modes modes
         self.truth = truth
         self.wait_reader_s = wait_reader_s
         self.wait_readers = max(1, int(wait_readers))
@@ -103,43 +118,48 @@ class SimProcess:
         self.stop_requested = True
 
     # ------------------------------------------------------------------ streams
-    def _open_dm(self) -> Stream:
-        name, n = self.cfg.streams.dm, self.bench.dm.n_act
-        if stream_path(name).exists():
-            try:
-                s = Stream.open(name)
-            except StreamNotFoundError:
-                s = None
-            if s is not None:
-                if s.shape != (n, n):
-                    raise SimStreamError(f"DM stream {name!r} has shape {s.shape}, the config's DM needs ({n}, {n});"
-                                         f" remove it (rtc streams rm {name}) or use a matching config")
-                return s
-        s = Stream.create(name, (n, n), np.float32, nb_keywords=4)
-        s.write(np.zeros((n, n), np.float32))
-        log.info("created flat DM stream %s (%d x %d)", name, n, n)
+    def _create_outputs(self, wfs, exist_ok: str = "reuse"):
+        """Camera, science and truth streams (truth None without ``truth``)."""
+        outs = tuple(self._make(key, wfs, exist_ok) for key in ("camera", "science", "truth"))
+        self._streams += [s for s in outs if s is not None]
+        return outs
+
+    def _make(self, key: str, wfs, exist_ok: str = "reuse") -> Stream | None:
+        # "reuse": a leftover of the same shape is taken over, so readers of a daemon that outlived us stay attached
+        st, cfg = self.cfg.streams, self.cfg
+        if key == "camera":
+            s = Stream.create(st.camera, wfs.frame_shape, np.float32, nb_keywords=16, cbsize=st.camera_cbsize,
+                              exist_ok=exist_ok)
+            kw = {"magnitude": float(cfg.photons.magnitude),
+                  "sensor": "modulated" if self.modulated else "unmodulated", "modulation": float(wfs.modulation),
+                  "photons": float(wfs.photons), "frame_rate_hz": float(cfg.timing.frame_rate_hz),
+                  "camera": cfg.camera.model, "config": cfg.name[:15], "frame": 0, "t_sim_s": 0.0}
+        elif key == "science":
+            s = Stream.create(st.science, (self.bench.science.image_px,) * 2, np.float32, nb_keywords=8,
+                              exist_ok=exist_ok)
+            kw = {"frame": 0, "strehl": 0.0, "strehl_long": 0.0, "resid_rms_nm": 0.0,
+                  "lambda_nm": float(cfg.science.wavelength_nm)}
+        else:
+            if not self.truth:
+                return None
+            s = Stream.create(st.truth, (self.bench.modes.n_modes,), np.float32, nb_keywords=4, exist_ok=exist_ok)
+            kw = {"frame": 0, "resid_rms_nm": 0.0}
+        for k, v in kw.items():
+            s.set_keyword(k, v)
         return s
 
-    def _create_outputs(self, wfs):
-        st, cfg = self.cfg.streams, self.cfg
-        cam = Stream.create(st.camera, wfs.frame_shape, np.float32, nb_keywords=16, cbsize=st.camera_cbsize)
-        static = {"magnitude": float(cfg.photons.magnitude), "sensor": "modulated" if self.modulated else "unmodulated",
-                  "modulation": float(wfs.modulation), "photons": float(wfs.photons),
-                  "frame_rate_hz": float(cfg.timing.frame_rate_hz), "camera": cfg.camera.model,
-                  "config": cfg.name[:15], "frame": 0, "t_sim_s": 0.0}
-        for k, v in static.items():
-            cam.set_keyword(k, v)
-        sci = Stream.create(st.science, (self.bench.science.image_px,) * 2, np.float32, nb_keywords=8)
-        for k, v in {"frame": 0, "strehl": 0.0, "strehl_long": 0.0, "resid_rms_nm": 0.0,
-                     "lambda_nm": float(cfg.science.wavelength_nm)}.items():
-            sci.set_keyword(k, v)
-        tru = None
-        if self.truth:
-            tru = Stream.create(st.truth, (self.bench.modes.n_modes,), np.float32, nb_keywords=4)
-            tru.set_keyword("frame", 0)
-            tru.set_keyword("resid_rms_nm", 0.0)
-        self._streams += [s for s in (cam, sci, tru) if s is not None]
-        return cam, sci, tru
+    def _renew(self, wfs, outs: tuple, force: bool = False) -> tuple:
+        """Make again any output stream someone removed or replaced (``force``: all, e.g. after a truncation)."""
+        new = []
+        for key, s in zip(("camera", "science", "truth"), outs):
+            if s is not None and (force or s.replaced()):
+                log.warning("stream %s was %s: making it again", s.name, "damaged" if force else "removed or replaced")
+                self._streams.remove(s)
+                s.close()
+                s = self._make(key, wfs, "replace" if force else "reuse")
+                self._streams.append(s)
+            new.append(s)
+        return tuple(new)
 
     # ------------------------------------------------------------------ the loop
     def run(self, frames: int | None = None, duration_s: float | None = None) -> RunStats:
@@ -155,35 +175,48 @@ class SimProcess:
         if duration_s is not None:
             n_dur = int(round(duration_s * t.frame_rate_hz))
             frames = n_dur if frames is None else min(frames, n_dur)
-        dm = self._open_dm()
-        self._streams.append(dm)
-        dm_reader = StreamReader(dm)
-        tl = Timeline(self.bench, self.modulated, command_um=np.array(dm.array, np.float32))
-        cam, sci, tru = self._create_outputs(wfs)
+        dm = DmLink(self.cfg.streams.dm, self.bench.dm.n_act)
+        tl = Timeline(self.bench, self.modulated, command_um=dm.open())
+        try:
+            cam, sci, tru = self._create_outputs(wfs)
+        except BaseException:
+            dm.close()
+            raise
         self._wait_for_reader(cam)
         dm_buf = np.empty((self.bench.dm.n_act,) * 2, np.float32)
         n_updates = n_timeouts = n_over = 0
         cam_cnt0_first = None
-        last_status = t0 = time.monotonic()
+        last_status = last_renew = t0 = t_grid = time.monotonic()
+        behind = _Behind(t.frame_rate_hz)
         k = 0
         try:
             while not self.stop_requested and (frames is None or k < frames):
-                if self.clock == "realtime":
-                    n_updates += self._poll_dm(dm_reader, dm_buf, tl)
+                if self.clock == "realtime" and dm.poll(dm_buf):
+                    tl.submit_now(dm_buf)
+                    n_updates += 1
                 f = tl.next_frame()
                 if self.clock == "realtime":
-                    deadline = t0 + (f.index + 1) * tl.frame_s
+                    deadline = t_grid + (f.index + 1) * tl.frame_s
                     slack = deadline - time.monotonic()
                     if slack > 0:
                         time.sleep(slack)
                     else:
                         n_over += 1
-                cnt0 = self._post(f, cam, sci, tru)
+                        if -slack > tl.frame_s:  # over a frame late: drop the backlog, like a camera
+                            t_grid -= slack
+                            behind.note(f.index, -slack)
+                try:
+                    cnt0 = self._post(f, cam, sci, tru)
+                except StreamResizedError as exc:  # truncated under us: a new file, the readers reopen it
+                    log.warning("%s", exc)
+                    cam, sci, tru = self._renew(wfs, (cam, sci, tru), force=True)
+                    cam_cnt0_first = None
+                    cnt0 = self._post(f, cam, sci, tru)
                 if cam_cnt0_first is None:
                     cam_cnt0_first = cnt0 - f.index
                 k += 1
                 if self.clock == "lockstep" and (frames is None or k < frames):
-                    got = self._await_dm(dm_reader, dm_buf, t.dm_timeout_s, cam.inode)
+                    got = self._await_dm(dm, dm_buf, t.dm_timeout_s, cam.inode)
                     if got is None:
                         n_timeouts += 1
                     else:
@@ -192,18 +225,24 @@ class SimProcess:
                         tl.submit(dm_buf, from_frame=min(src, f.index) if src >= 0 else f.index)
                         n_updates += 1
                 now = time.monotonic()
+                if now - last_renew >= _RENEW_S:
+                    last_renew = now
+                    renewed = self._renew(wfs, (cam, sci, tru))
+                    if renewed[0] is not cam:
+                        cam_cnt0_first = None
+                    cam, sci, tru = renewed
                 if now - last_status >= t.status_interval_s:
                     last_status = now
                     log.info("frame %d  t_sim %.3f s  %.1f frames/s  resid %.1f nm  dm updates %d  timeouts %d"
                              "  overruns %d", f.index, f.t_center_s, k / (now - t0), f.residual_rms_nm,
                              n_updates, n_timeouts, n_over)
         finally:
-            dm_reader.close()
+            dm.close()
             for s in self._streams:
                 s.close()
             self._streams.clear()
         wall = time.monotonic() - t0
-        return RunStats(k, n_updates, n_timeouts, n_over, tl.late_commands, wall, k * tl.frame_s)
+        return RunStats(k, n_updates, n_timeouts, n_over, tl.late_commands, wall, k * tl.frame_s, dm.incidents)
 
     def _wait_for_reader(self, cam: Stream) -> None:
         end = time.monotonic() + self.wait_reader_s
@@ -216,8 +255,9 @@ class SimProcess:
         cam.set_keyword("t_sim_s", float(f.t_center_s))
         cnt0 = cam.write(f.raw)
         science = self.bench.science
-        img, strehl = science.accumulate(f.residual_opd_nm)
-        if f.index % self.cfg.science.decimation == 0:
+        publish = f.index % self.cfg.science.decimation == 0
+        img, strehl = science.accumulate(f.residual_opd_nm, with_strehl=publish)
+        if publish:
             sci.set_keyword("frame", f.index)
             sci.set_keyword("strehl", strehl)
             sci.set_keyword("strehl_long", science.strehl_long)
@@ -229,28 +269,42 @@ class SimProcess:
             tru.write(self.bench.modes.project(f.residual_opd_nm))
         return cnt0
 
-    def _await_dm(self, reader: StreamReader, buf: np.ndarray, timeout_s: float, cam_inode: int) -> int | None:
+    def _await_dm(self, dm: DmLink, buf: np.ndarray, timeout_s: float, cam_inode: int) -> int | None:
         """Wait for the next DM update; its trigger cnt0 on the camera stream (0 if unrecorded), None on timeout."""
         end = time.monotonic() + timeout_s
         while not self.stop_requested:
             left = end - time.monotonic()
             if left <= 0:
                 return None
-            try:
-                fr = reader.read(timeout=min(left, _SLICE_S), out=buf)
-            except TimeoutError:
-                continue
-            return int(fr.trigger_cnt0) if fr.trigger_inode == cam_inode else 0
+            fr = dm.read(buf, min(left, _SLICE_S))
+            if fr is not None:
+                return int(fr.trigger_cnt0) if fr.trigger_inode == cam_inode else 0
         return None
 
-    @staticmethod
-    def _poll_dm(reader: StreamReader, buf: np.ndarray, tl: Timeline) -> int:
-        try:
-            reader.read_nowait(out=buf)
-        except WouldBlock:
-            return 0
-        tl.submit_now(buf)
-        return 1
+
+class _Behind:
+    """The realtime clock's rate-limited warning that this machine cannot keep the frame rate."""
+
+    def __init__(self, rate_hz: float) -> None:
+        self.rate_hz = rate_hz
+        self.events = 0
+        self._since = 0
+        self._worst_s = 0.0
+        self._warned_at: float | None = None
+
+    def note(self, frame: int, late_s: float) -> None:
+        self.events += 1
+        self._since += 1
+        self._worst_s = max(self._worst_s, late_s)
+        now = time.monotonic()
+        if self._warned_at is None or now - self._warned_at >= BEHIND_WARN_S:
+            log.warning("realtime clock behind: frame %d was %.1f ms late (%d time(s) over a frame late since the "
+                        "last warning, worst %.1f ms); this machine cannot keep %g frames/s: lower "
+                        "timing.frame_rate_hz or use --clock lockstep", frame, late_s * 1e3, self._since,
+                        self._worst_s * 1e3, self.rate_hz)
+            self._warned_at = now
+            self._since = 0
+            self._worst_s = 0.0
 
 
 def _replace(cfg, section: str, **values):

@@ -63,7 +63,9 @@ class SimBench:
     def modes(self) -> ModalBasis:
         """The modal basis (built on first use; the MagAO-X one comes from the disk cache after the first build)."""
         if self._modes is None:
-            self._modes = build_modal_basis(self.cfg, self.dm, self.pupil)
+            modes = build_modal_basis(self.cfg, self.dm, self.pupil)
+            modes.basis_id = f"{self.cfg.name}-{modes.kind}-{modes.n_modes}-v1"
+            self._modes = modes
         return self._modes
 
     def noise_rng(self) -> np.random.Generator:

@@ -1,14 +1,18 @@
 """``rtc bench loop``: end-to-end latency of the daemon, WFS frame post -> DM command post, per stage.
 
 Where it sits: measures :class:`rtc.daemon.loop.RtcLoop` exactly as ``rtc run`` drives it (control/telemetry thread
-running, real-time settings applied where permitted), fed by a synthetic camera process (``spawn``) that posts
-(2P, 2P) frames at a fixed cadence on its own CPU. Cases: {1 kHz, 2 kHz} x {CNN, linear}, small config
-(P = 24, 140 modes, 14x14 DM). Latency = DM ``writetime`` - camera frame ``writetime`` on the stream clock, taken
-from the loop's own stage ring (``total``); overhead = total - inference, per frame.
+running, real-time settings applied where permitted) on the **shipped** loop configs (``rtc/configs/small_cnn.toml``,
+``small_linear.toml``: their engines, M2C, gains, limits and safety interlocks, all on), changed only where a
+benchmark must (:func:`bench_overrides`: private stream names and sockets, loop closed at start, the CPU and
+scheduler settings asked for). A synthetic camera process (``spawn``) on its own CPU posts the engine's
+flat-wavefront reference frames with photon noise at a fixed cadence, so the loop runs closed with its modes
+at noise level.
 
-The CNN is the shipped small model when one is found under ``engines/models/`` (or ``--model``), else a
-representative untrained ONNX of the small size built with ``engines.training`` (needs torch; said in the
-output). matplotlib is imported only to draw the histogram.
+Per case: latency = DM ``writetime`` - camera frame ``writetime`` (the loop's ``total`` stage); overhead = every
+microsecond of the frame's period that is not inference: total - inference, plus the secondary writes after
+the DM post (loop channel, modeval, modecmd, timing stream; measured from the DM post to the end of the step).
+Frame accounting: posted = warm-up + seen + missed + errors + unread (unread: posted after the loop stopped;
+0 when the loop consumed the last frame), every term reported.
 """
 
 from __future__ import annotations
@@ -26,22 +30,26 @@ from pathlib import Path
 import numpy as np
 
 from rtc.bench.machine import describe, header_lines
-from rtc.paths import MODELS_DIR
+from rtc.paths import CONFIGS_DIR
+from streams import CLOCK_ISIO
 
-__all__ = ["main", "run_case"]
+__all__ = ["main", "run_case", "run_in_process", "bench_overrides", "SHIPPED"]
 
-SMALL = {"p": 24, "n_modes": 140, "n_act": 14}
+SHIPPED = {"cnn": CONFIGS_DIR / "small_cnn.toml", "linear": CONFIGS_DIR / "small_linear.toml"}
+_clock_ns = time.clock_gettime_ns
 
 
 def _build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="rtc bench loop", description="End-to-end WFS frame -> DM command latency of the control daemon.",
+        prog="rtc bench loop", description="End-to-end WFS frame -> DM command latency of the control daemon, "
+        "on the shipped loop configs (rtc/configs/small_cnn.toml, small_linear.toml) with safety on.",
         epilog="environment: MILK_SHM_DIR is replaced by a private temporary directory for the benchmark.")
     p.add_argument("--frames", type=int, default=100_000, help="measured frames per case (default 100000)")
-    p.add_argument("--warmup", type=int, default=1000, help="frames discarded at the start of each case")
+    p.add_argument("--warmup", type=int, default=1000, help="frames posted before the measurement of each case")
     p.add_argument("--rates", default="1000,2000", help="camera cadences, Hz (default 1000,2000)")
-    p.add_argument("--engines", default="cnn,linear", help="engines to run (default cnn,linear)")
-    p.add_argument("--model", help="CNN ONNX file or export directory (default: shipped small model)")
+    p.add_argument("--engines", default="cnn,linear",
+                   help="shipped configs to run: cnn (small_cnn.toml), linear (small_linear.toml)")
+    p.add_argument("--model", help="CNN ONNX file or export directory instead of small_cnn.toml's engine.path")
     p.add_argument("--json", type=Path, help="write the results (one object per case) to this file")
     p.add_argument("--png", type=Path, help="histogram PNG (default: next to --json, else out/bench_loop.png)")
     p.add_argument("--loop-cpu", type=int, default=None, help="CPU for the loop thread (default: the last)")
@@ -61,16 +69,22 @@ def _build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _camera_frames(shape: tuple) -> list:
-    """32 noisy pupil frames (seeded) the synthetic camera cycles through."""
-    from rtc.bench.synthetic import pupil_frame
+def bench_overrides(workdir: Path, tag: str, frames: int, spin_us: float, telemetry_hz: float,
+                    loop_cpu: int | None, fifo: int, model: str | None = None) -> dict:
+    """What the benchmark changes in a shipped config: names, sockets, loop on at start, CPU and scheduler."""
+    over = {
+        "name": "bench", "input": {"stream": "bcam", "spin_us": spin_us}, "dm": {"prefix": "bdm"},
+        "controller": {"loop_on_at_start": True},
+        "control": {"endpoint": f"ipc://{workdir}/ctl_{tag}", "telemetry_endpoint": f"ipc://{workdir}/tel_{tag}",
+                    "telemetry_hz": telemetry_hz, "stats_ring": frames},
+        "realtime": {"cpus": [] if loop_cpu is None else [loop_cpu], "sched_fifo_priority": fifo},
+    }
+    if model:
+        over["engine"] = {"path": str(Path(model).resolve())}
+    return over
 
-    rng = np.random.default_rng(0)
-    base = pupil_frame(shape[0] // 2)
-    return [np.clip(base * (1 + 0.05 * rng.standard_normal(shape)), 0, None).astype(np.float32) for _ in range(32)]
 
-
-def _camera_writer(shm_dir: str, name: str, shape: tuple, rate_hz: float, n_frames: int, cpu: int | None,
+def _camera_writer(shm_dir: str, name: str, frames: list, rate_hz: float, n_frames: int, cpu: int | None,
                    fifo: int, ready, start, result, spin_us: float = 250.0) -> None:
     """Child process: create the camera stream and post ``n_frames`` on an absolute schedule."""
     os.environ["MILK_SHM_DIR"] = shm_dir
@@ -88,14 +102,14 @@ def _camera_writer(shm_dir: str, name: str, shape: tuple, rate_hz: float, n_fram
     from streams import Stream
 
     set_timer_slack(1)  # its sleeps end on time (a normal thread's may end 50 µs late)
-    frames = _camera_frames(shape)
-    s = Stream.create(name, shape, np.float32)
+    s = Stream.create(name, frames[0].shape, np.float32)
     ready.set()
     start.wait(60)
     period = int(round(1e9 / rate_hz))
     spin_ns = int(spin_us * 1e3)
     t0 = time.monotonic_ns() + 20_000_000
     late = 0
+    n = len(frames)
     for k in range(n_frames):
         target = t0 + k * period
         while True:
@@ -106,97 +120,111 @@ def _camera_writer(shm_dir: str, name: str, shape: tuple, rate_hz: float, n_fram
                 time.sleep((dt - spin_ns) / 1e9)  # sleep most of the way, spin the last spin_us
         if -dt > period:
             late += 1
-        s.write(frames[k & 31])
-    result.put({"late_posts": late})
+        s.write(frames[k % n])
+    result.put({"late_posts": late, "posted": n_frames})
     time.sleep(0.5)
     s.close()
 
 
-def _find_model(arg: str | None) -> tuple[Path | None, str]:
-    if arg:
-        return Path(arg), "given"
-    models = MODELS_DIR
-    if models.is_dir():
-        # fp32 first: on the CPU provider an fp16 file is upcast at load (same arithmetic, extra casts)
-        for pattern in ("*small*fp32.onnx", "*small*.onnx", "*small*/model_fp32.onnx", "*.onnx", "*/model_fp32.onnx"):
-            found = sorted(models.glob(pattern))
-            if found:
-                return found[0], "shipped"
-    return None, ""
+class _Accounting:
+    """Called at every frame boundary: warm-up cut, secondary-write times, frame accounting, stop condition."""
+
+    def __init__(self, loop, warmup: int, frames: int, posted: int, progress: str = "") -> None:
+        self.loop, self.warmup, self.posted, self.progress = loop, warmup, posted, progress
+        self.secondary = np.zeros(frames + 16, np.int64)
+        self.n = 0
+        self.measuring = warmup == 0
+        self.warm_cnt0 = 0  # frames 1..warm_cnt0 belong to the warm-up
+        self.missed0 = self.errors0 = self.trips0 = 0
+        self._frames = 0
+        self._step = max(1, frames // 10)
+        self.writer_done = False
+        self.missed_end = self.last_read = 0
+
+    def __call__(self) -> None:
+        t_end = _clock_ns(CLOCK_ISIO)
+        lp = self.loop
+        t = lp.timer
+        new = t.frames != self._frames
+        self._frames = t.frames
+        if new and self.measuring and self.n < self.secondary.size:
+            self.secondary[self.n] = t_end - lp.streams["dm"].times()[1]  # DM post -> end of this step
+            self.n += 1
+        if not self.measuring and lp.last_cnt0 >= self.warmup:
+            self.measuring = True
+            self.warm_cnt0 = lp.last_cnt0
+            self.missed0, self.errors0, self.trips0 = lp.reader.missed_frames, lp.errors, lp.safety.trip_count
+            t.reset()
+            self._frames = 0
+            return
+        if self.measuring and new and self.progress and t.frames % self._step == 0:
+            print(f"  {self.progress}: {t.frames} frames", file=sys.stderr, flush=True)
+        if lp.last_cnt0 >= self.posted or (t.timeouts and (self.measuring or self.writer_done)):
+            lp.stop_requested = True
+
+    def finish(self) -> None:
+        """Take the reader's counters (before the loop shuts down and closes it)."""
+        r = self.loop.reader
+        self.missed_end, self.last_read = r.missed_frames, r.last_cnt0
+
+    def row(self, case: str, rate_hz: float, engine_name: str, cfg, overrides: dict, late: int) -> dict:
+        """The result row of a finished case (µs), from the loop's own stage ring and this accounting."""
+        lp = self.loop
+        t = lp.timer
+        seen = int(t.frames)
+        missed = int(self.missed_end - self.missed0)
+        errors = int(lp.errors - self.errors0)
+        unread = int(self.posted - max(self.last_read, self.warm_cnt0))
+        tot, inf = t.window("total"), t.window("inference")
+        k = min(tot.size, self.n)
+        to_post = tot - inf
+        overhead = to_post[:k] + self.secondary[:k]
+        st = t.statistics()
+
+        def q(v: np.ndarray, p: float) -> float:
+            return float(np.percentile(v, p) / 1e3) if v.size else 0.0
+
+        row = {
+            "case": case, "rate_hz": rate_hz, "engine": engine_name, "config": str(SHIPPED[engine_name]),
+            "overrides": overrides, "safety": bool(cfg.safety.enabled), "spin_us": cfg.input.spin_us,
+            "posted": int(self.posted), "warmup_frames": int(self.warm_cnt0), "frames": seen,
+            "missed_frames": missed, "errors": errors, "unread": unread,
+            "accounted": self.warm_cnt0 + seen + missed + errors + unread == self.posted,
+            "trips": int(lp.safety.trip_count - self.trips0), "last_trip": lp.last_trip,
+            "median_us": st.stages["total"].median_us, "p99_us": st.stages["total"].p99_us,
+            "p999_us": st.stages["total"].p999_us, "max_us": st.stages["total"].max_us,
+            "inference_median_us": st.stages["inference"].median_us,
+            "overhead_median_us": q(overhead, 50), "overhead_p99_us": q(overhead, 99),
+            "overhead_to_post_median_us": q(to_post, 50),
+            "secondary_median_us": q(self.secondary[:k], 50), "secondary_p99_us": q(self.secondary[:k], 99),
+            "stages": {name: v.as_dict() for name, v in st.stages.items()},
+            "writer_late_posts": late, "provider": getattr(lp.engine, "provider", "?"),
+            "model": str(cfg.engine.path),
+        }
+        row["_total_us"] = tot / 1e3
+        return row
 
 
-def _representative_cnn(directory: Path, kit) -> Path:
-    """Untrained CNN of the small size (engines.training defaults), exported to ONNX fp32."""
-    import torch  # only here: the benchmark's fallback when no model is shipped
+def _load(engine_name: str, overrides: dict):
+    from rtc.daemon.config import load_loop_config
+    from rtc.daemon.loop import RtcLoop
 
-    from engines import LinearEngine
-    from engines.preprocess import input_valid_mask
-    from engines.training.export import export_onnx
-    from engines.training.model import CnnReconstructor
-
-    torch.manual_seed(0)
-    lin = LinearEngine(kit.engine_path)
-    shape = lin.input_shape
-    mask = input_valid_mask(shape)
-    R = lin.control_matrix[:, mask.ravel()]
-    model = CnnReconstructor(shape, R, mask)
-    report = export_onnx(model, lin.metadata, directory / "cnn", fp16=False)
-    return Path(report["files"]["fp32"])
+    cfg = load_loop_config(SHIPPED[engine_name], overrides)
+    return cfg, RtcLoop(cfg)
 
 
-def _bench_config(engine_name: str, engine_path: Path, kit, workdir: Path, tag: str, frames: int, spin_us: float,
-                  telemetry_hz: float, loop_cpu: int | None, fifo: int):
-    """The daemon config of one case and its own stream directory (MILK_SHM_DIR is set to it)."""
-    import conftree
-    from rtc.daemon.config import LoopConfig
+def _frames_for(loop) -> list:
+    from rtc.bench.synthetic import reference_frames
 
-    shm = workdir / f"shm_{tag}"
-    shm.mkdir()
-    os.environ["MILK_SHM_DIR"] = str(shm)
-    cfg = conftree.from_dict(LoopConfig, {
-        "name": "bench", "input": {"stream": "bcam", "trigger_timeout_s": 1.0, "open_timeout_s": 30.0,
-                                   "spin_us": spin_us},
-        "engine": {"path": str(engine_path), "provider": "cpu", "threads": 1},
-        "controller": {"gain": 0.1, "leak": 0.01, "limit_nm": 1e5, "loop_on_at_start": True},
-        "dm": {"m2c": str(kit.m2c_path), "prefix": "bdm"},
-        "safety": {"enabled": False},
-        "control": {"endpoint": f"ipc://{workdir}/ctl_{tag}", "telemetry_endpoint": f"ipc://{workdir}/tel_{tag}",
-                    "telemetry_hz": telemetry_hz, "stats_ring": frames},
-        "realtime": {"cpus": [] if loop_cpu is None else [loop_cpu], "sched_fifo_priority": fifo,
-                     "gc_freeze": True},
-    })
-    return cfg, shm
+    return reference_frames(loop.pre.params.reference, 32, flux=2e4, seed=0)
 
 
-def _row(loop, case: str, rate_hz: float, engine_name: str, engine_path: Path, spin_us: float, missed: int,
-         late: int) -> dict:
-    """The result row of a finished case (µs), from the loop's own stage ring."""
-    t = loop.timer
-    tot = t.window("total")
-    overhead = tot - t.window("inference")
-    st = t.statistics()
-    row = {
-        "case": case, "rate_hz": rate_hz, "engine": engine_name, "spin_us": spin_us,
-        "median_us": st.stages["total"].median_us, "p99_us": st.stages["total"].p99_us,
-        "p999_us": st.stages["total"].p999_us, "max_us": st.stages["total"].max_us,
-        "missed_frames": int(missed), "frames": int(t.frames),
-        "overhead_median_us": float(np.median(overhead) / 1e3) if overhead.size else 0.0,
-        "overhead_p99_us": float(np.percentile(overhead, 99) / 1e3) if overhead.size else 0.0,
-        "stages": {k: v.as_dict() for k, v in st.stages.items()},
-        "writer_late_posts": late, "provider": getattr(loop.engine, "provider", "?"),
-        "model": str(engine_path),
-    }
-    row["_total_us"] = tot / 1e3
-    return row
-
-
-def run_in_process(engine_name: str, engine_path: Path, kit, frames: int, warmup: int, workdir: Path) -> dict:
+def run_in_process(engine_name: str, frames: int, warmup: int, workdir: Path, model: str | None = None) -> dict:
     """Camera and loop in one thread (write a frame, step): the daemon's CPU cost without any wake-up.
 
     The same loop, streams and stages as :func:`run_case`; ``wake`` is then only the reader's copy (and the
     rest of the camera's write), so overhead here is the floor the cross-process cases start from.
     """
-    from rtc.daemon.loop import RtcLoop
     from rtc.daemon.rtsettings import gc_off, gc_on
     from streams import Stream
 
@@ -204,72 +232,68 @@ def run_in_process(engine_name: str, engine_path: Path, kit, frames: int, warmup
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     except OSError:
         pass
-    cfg, _ = _bench_config(engine_name, engine_path, kit, workdir, f"{engine_name}_inproc", frames, 0.0, 5.0, None, 0)
-    cam = Stream.create("bcam", kit.frame_shape, np.float32)
-    images = _camera_frames(kit.frame_shape)
-    loop = RtcLoop(cfg)
+    tag = f"{engine_name}_inproc"
+    os.environ["MILK_SHM_DIR"] = str(_shm(workdir, tag))
+    over = bench_overrides(workdir, tag, frames, 0.0, 5.0, None, 0, model)
+    cfg, loop = _load(engine_name, over)
+    images = _frames_for(loop)
+    cam = Stream.create("bcam", images[0].shape, np.float32)
+    acc = _Accounting(loop, warmup, frames, warmup + frames)
     try:
         loop.open_streams()
         loop.controller.loop_on()
         gc_off()
         for k in range(warmup + frames):
-            if k == warmup:
-                loop.timer.reset()
             cam.write(images[k & 31])
             loop.step()
-        return _row(loop, f"{engine_name}@in-process", 0.0, engine_name, engine_path, 0.0,
-                    loop.reader.missed_frames, 0)
+            acc()
+        acc.finish()
+        return acc.row(f"{engine_name}@in-process", 0.0, engine_name, cfg, over, 0)
     finally:
         gc_on()
         loop.shutdown()
         cam.close()
 
 
-def run_case(rate_hz: float, engine_name: str, engine_path: Path, kit, frames: int, warmup: int,
-             loop_cpu: int | None, writer_cpu: int | None, fifo: int, workdir: Path, spin_us: float = 0.0,
-             telemetry_hz: float = 5.0, writer_spin_us: float = 250.0, writer_fifo: int | None = None) -> dict:
-    """Run one case and return its result row (µs)."""
-    from rtc.daemon.loop import RtcLoop
+def _shm(workdir: Path, tag: str) -> Path:
+    shm = workdir / f"shm_{tag}"
+    shm.mkdir()
+    return shm
+
+
+def run_case(rate_hz: float, engine_name: str, frames: int, warmup: int, loop_cpu: int | None,
+             writer_cpu: int | None, fifo: int, workdir: Path, spin_us: float = 0.0, telemetry_hz: float = 5.0,
+             writer_spin_us: float = 250.0, writer_fifo: int | None = None, model: str | None = None) -> dict:
+    """Run one case (shipped config ``SHIPPED[engine_name]``) and return its result row (µs)."""
     from rtc.daemon.rtsettings import apply_realtime, gc_on
     from rtc.daemon.server import ControlServer
 
-    cfg, shm = _bench_config(engine_name, engine_path, kit, workdir, f"{engine_name}_{int(rate_hz)}", frames,
-                             spin_us, telemetry_hz, loop_cpu, fifo)
+    tag = f"{engine_name}_{int(rate_hz)}"
+    shm = _shm(workdir, tag)
+    os.environ["MILK_SHM_DIR"] = str(shm)
+    over = bench_overrides(workdir, tag, frames, spin_us, telemetry_hz, loop_cpu, fifo, model)
+    cfg, loop = _load(engine_name, over)
     ctx = mp.get_context("spawn")
     ready, start, result = ctx.Event(), ctx.Event(), ctx.Queue()
     total = frames + warmup
-    writer = ctx.Process(target=_camera_writer, args=(str(shm), "bcam", kit.frame_shape, rate_hz, total,
-                                                      writer_cpu,
-                                                      (fifo if writer_fifo is None else writer_fifo)
-                                                      if writer_cpu != loop_cpu else 0,
-                                                      ready, start, result, writer_spin_us), daemon=True)
+    wfifo = (fifo if writer_fifo is None else writer_fifo) if writer_cpu != loop_cpu else 0
+    writer = ctx.Process(target=_camera_writer, args=(str(shm), "bcam", _frames_for(loop), rate_hz, total,
+                                                      writer_cpu, wfifo, ready, start, result, writer_spin_us),
+                         daemon=True)
     writer.start()
     if not ready.wait(60):
         writer.kill()
         raise RuntimeError("camera writer did not start")
-    loop = RtcLoop(cfg)
     loop.open_streams()
     server = ControlServer(loop, cfg.control.endpoint, cfg.control.telemetry_endpoint)
     server.start()
     apply_realtime(cfg.realtime)
-    state = {"missed0": 0, "reset": False}
-    step = max(1, frames // 10)
+    acc = _Accounting(loop, warmup, frames, total, f"{engine_name} @ {rate_hz:g} Hz")
 
     def boundary() -> None:
-        t = loop.timer
-        if not state["reset"] and t.frames >= warmup:
-            state["missed0"] = loop.reader.missed_frames
-            t.reset()
-            state["reset"] = True
-            return
-        if state["reset"]:
-            if t.frames and t.frames % step == 0:
-                print(f"  {engine_name} @ {rate_hz:g} Hz: {t.frames}/{frames} frames", file=sys.stderr, flush=True)
-            seen = t.frames + loop.reader.missed_frames - state["missed0"]
-            if seen >= frames or t.timeouts:
-                loop.stop_requested = True
-        elif t.timeouts and not writer.is_alive():
-            loop.stop_requested = True
+        if loop.timer.timeouts and not writer.is_alive():
+            acc.writer_done = True
+        acc()
 
     start.set()
     try:
@@ -282,10 +306,10 @@ def run_case(rate_hz: float, engine_name: str, engine_path: Path, kit, frames: i
         except queue.Empty:
             late = -1
         writer.join(10)
-        missed = loop.reader.missed_frames - state["missed0"]
+        acc.finish()
         loop.shutdown()
     case = f"{engine_name}@{rate_hz:g}Hz" + (f"+spin{spin_us:g}" if spin_us else "")
-    return _row(loop, case, rate_hz, engine_name, engine_path, spin_us, missed, late)
+    return acc.row(case, rate_hz, engine_name, cfg, over, late)
 
 
 def _histogram(rows: list[dict], path: Path) -> None:
@@ -297,86 +321,80 @@ def _histogram(rows: list[dict], path: Path) -> None:
     fig, axes = plt.subplots(1, len(rows), figsize=(4.5 * len(rows), 3.5), squeeze=False)
     for ax, r in zip(axes[0], rows):
         v = r["_total_us"]
-        ax.hist(v, bins=np.linspace(0, max(float(np.percentile(v, 99.99)), 1.0) * 1.1, 120), log=True)
-        for q, ls in ((r["median_us"], "-"), (r["p99_us"], "--"), (r["p999_us"], ":")):
-            ax.axvline(q, color="k", ls=ls, lw=0.8)
-        ax.set_title(f"{r['case']} ({r['frames']} frames)")
-        ax.set_xlabel("WFS frame -> DM post (µs)")
+        ax.hist(v, bins=np.linspace(0, max(float(np.percentile(v, 99.99)), 1.0) * 1.1, 120), log=True,
+                label=f"{r['frames']} frames")
+        for qv, ls, name in ((r["median_us"], "-", "median"), (r["p99_us"], "--", "p99"),
+                             (r["p999_us"], ":", "p99.9")):
+            ax.axvline(qv, color="k", ls=ls, lw=0.8, label=f"{name} {qv:.0f} µs")
+        ax.set_title(f"{r['case']} (safety on, {r['missed_frames']} missed)")
+        ax.set_xlabel("WFS frame write -> DM post (µs)")
+        ax.legend(fontsize=7)
     axes[0][0].set_ylabel("frames")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = _build_parser().parse_args(argv)
-    from rtc.bench.synthetic import make_kit
-
-    rates = [float(r) for r in args.rates.split(",") if r]
-    names = [e.strip() for e in args.engines.split(",") if e.strip()]
-    bad = [n for n in names if n not in ("cnn", "linear")]
-    if bad or args.frames < 1:
-        print(f"rtc bench loop: unknown engine {bad} (choose cnn, linear) or frames < 1", file=sys.stderr)
-        return 2
-    ncpu = len(os.sched_getaffinity(0))
-    cpus = sorted(os.sched_getaffinity(0))
-    loop_cpu = args.loop_cpu if args.loop_cpu is not None else (cpus[-1] if ncpu > 1 else None)
-    writer_cpu = args.writer_cpu if args.writer_cpu is not None else (cpus[0] if ncpu > 1 else None)
-    rows = []
-    with tempfile.TemporaryDirectory(prefix="rtc_bench_loop_") as tmp:
-        work = Path(tmp)
-        model, origin = _find_model(args.model)
-        kit_kw = dict(SMALL)
-        if model is not None:
-            from engines import load_engine
-
-            e = load_engine(model, provider="cpu")
-            kit_kw = {"p": e.input_shape[1], "n_modes": e.n_modes, "n_act": SMALL["n_act"]}
-        kit = make_kit(work / "kit", **kit_kw)
-        paths = {"linear": kit.engine_path}
-        if "cnn" in names:
-            if model is None:
-                try:
-                    model, origin = _representative_cnn(work, kit), "representative (untrained, small size)"
-                except ImportError as exc:
-                    print(f"rtc bench loop: no shipped CNN and cannot build one ({exc}); skipping cnn",
-                          file=sys.stderr)
-                    names = [n for n in names if n != "cnn"]
-            paths["cnn"] = model
-        machine = describe("onnxruntime")
-        print("\n".join(header_lines(machine)) + f"\nsettings: P={kit_kw['p']} n_modes="
-              f"{kit_kw['n_modes']} n_act={kit_kw['n_act']}, {args.frames} frames (+{args.warmup} warm-up) per "
-              f"case, loop CPU {loop_cpu}, writer CPU {writer_cpu}, SCHED_FIFO {args.fifo or 'off'} (camera "
-              f"{(args.fifo if args.writer_fifo is None else args.writer_fifo) or 'off'}), "
-              f"spin {args.spin_us:g} µs, camera spin {args.writer_spin_us:g} µs, telemetry {args.telemetry_hz:g} Hz, "
-              f"ORT threads 1, CNN: {paths.get('cnn', '-')} ({origin or '-'})", flush=True)
-        stalls = None
-        if args.probe_s > 0:
-            from rtc.bench.stalls import probe_in_child, summary_line
-
-            print(f"probing machine stalls on CPU {loop_cpu} for {args.probe_s:g} s ...", file=sys.stderr, flush=True)
-            stalls = probe_in_child(args.probe_s, loop_cpu, args.fifo)
-            print(summary_line(stalls), flush=True)
-        for rate in rates:
-            for name in names:
-                print(f"running {name} @ {rate:g} Hz ...", file=sys.stderr, flush=True)
-                rows.append(run_case(rate, name, paths[name], kit, args.frames, args.warmup, loop_cpu,
-                                     writer_cpu, args.fifo, work, args.spin_us, args.telemetry_hz,
-                                     args.writer_spin_us, args.writer_fifo))
-        if args.in_process:
-            for name in names:
-                print(f"running {name} in process ...", file=sys.stderr, flush=True)
-                rows.append(run_in_process(name, paths[name], kit, args.frames, args.warmup, work))
-    hdr = (f"{'case':<18}{'frames':>8}{'missed':>8}{'median':>9}{'p99':>9}{'p99.9':>9}{'max':>9}"
-           f"{'infer':>9}{'overhead':>10}{'late':>6}  (µs; late = camera posts > 1 period late)")
-    print(hdr)
+def _print_table(rows: list[dict]) -> None:
+    print(f"{'case':<18}{'posted':>8}{'warm-up':>8}{'seen':>8}{'missed':>7}{'errors':>7}{'unread':>7}"
+          f"{'trips':>6}{'median':>8}{'p99':>8}{'p99.9':>8}{'max':>8}{'infer':>7}{'overhead':>9}{'2nd':>6}"
+          f"{'late':>7}")
     for r in rows:
-        print(f"{r['case']:<18}{r['frames']:>8}{r['missed_frames']:>8}{r['median_us']:>9.1f}{r['p99_us']:>9.1f}"
-              f"{r['p999_us']:>9.1f}{r['max_us']:>9.1f}{r['stages']['inference']['median_us']:>9.1f}"
-              f"{r['overhead_median_us']:>10.1f}{r['writer_late_posts']:>6}")
+        print(f"{r['case']:<18}{r['posted']:>8}{r['warmup_frames']:>8}{r['frames']:>8}{r['missed_frames']:>7}"
+              f"{r['errors']:>7}{r['unread']:>7}{r['trips']:>6}{r['median_us']:>8.1f}{r['p99_us']:>8.1f}"
+              f"{r['p999_us']:>8.1f}{r['max_us']:>8.1f}{r['inference_median_us']:>7.1f}"
+              f"{r['overhead_median_us']:>9.1f}{r['secondary_median_us']:>6.1f}{r['writer_late_posts']:>7}"
+              + ("" if r["accounted"] else "  (accounting does not add up)"))
+    print("(µs, medians unless named; posted = warm-up + seen + missed + errors + unread; overhead = total - "
+          "inference + 2nd, 2nd = the writes after the DM post; late = camera posts > 1 period late)")
     print("stages (median µs): " + "; ".join(
         f"{r['case']}: " + " ".join(f"{k} {v['median_us']:.1f}" for k, v in r["stages"].items() if k != "period")
         for r in rows))
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _build_parser().parse_args(argv)
+    rates = [float(r) for r in args.rates.split(",") if r]
+    names = [e.strip() for e in args.engines.split(",") if e.strip()]
+    bad = [n for n in names if n not in SHIPPED]
+    if bad or args.frames < 1 or args.warmup < 0:
+        print(f"rtc bench loop: unknown engine {bad} (choose {', '.join(SHIPPED)}), frames < 1 or warmup < 0",
+              file=sys.stderr)
+        return 2
+    cpus = sorted(os.sched_getaffinity(0))
+    loop_cpu = args.loop_cpu if args.loop_cpu is not None else (cpus[-1] if len(cpus) > 1 else None)
+    writer_cpu = args.writer_cpu if args.writer_cpu is not None else (cpus[0] if len(cpus) > 1 else None)
+    machine = describe("onnxruntime")
+    print("\n".join(header_lines(machine)) + f"\nsettings: shipped configs "
+          f"{', '.join(SHIPPED[n].name for n in names)} (safety on) with the benchmark's overrides "
+          f"(names, sockets, loop on at start, CPUs); {args.frames} frames (+{args.warmup} warm-up) per case, "
+          f"loop CPU {loop_cpu}, writer CPU {writer_cpu}, SCHED_FIFO {args.fifo or 'off'} (camera "
+          f"{(args.fifo if args.writer_fifo is None else args.writer_fifo) or 'off'}), spin {args.spin_us:g} µs, "
+          f"camera spin {args.writer_spin_us:g} µs, telemetry {args.telemetry_hz:g} Hz, camera: each engine's "
+          f"flat-wavefront reference at 2e4 photons with photon noise; CNN: {args.model or 'as shipped'}",
+          flush=True)
+    stalls = None
+    if args.probe_s > 0:
+        from rtc.bench.stalls import probe_in_child, summary_line
+
+        print(f"probing machine stalls on CPU {loop_cpu} for {args.probe_s:g} s ...", file=sys.stderr, flush=True)
+        stalls = probe_in_child(args.probe_s, loop_cpu, args.fifo)
+        print(summary_line(stalls), flush=True)
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="rtc_bench_loop_") as tmp:
+        work = Path(tmp)
+        for rate in rates:
+            for name in names:
+                print(f"running {name} @ {rate:g} Hz ...", file=sys.stderr, flush=True)
+                rows.append(run_case(rate, name, args.frames, args.warmup, loop_cpu, writer_cpu, args.fifo, work,
+                                     args.spin_us, args.telemetry_hz, args.writer_spin_us, args.writer_fifo,
+                                     args.model if name == "cnn" else None))
+        if args.in_process:
+            for name in names:
+                print(f"running {name} in process ...", file=sys.stderr, flush=True)
+                rows.append(run_in_process(name, args.frames, args.warmup, work,
+                                           args.model if name == "cnn" else None))
+    _print_table(rows)
     png = args.png or (args.json.with_suffix(".png") if args.json else Path("out") / "bench_loop.png")
     try:
         png.parent.mkdir(parents=True, exist_ok=True)
@@ -386,7 +404,8 @@ def main(argv: list[str] | None = None) -> int:
         print("histogram skipped: matplotlib not installed (pip install .[plot])", file=sys.stderr)
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        clean = [{k: v for k, v in r.items() if not k.startswith("_")} | {"machine_stalls": stalls, "machine": machine} for r in rows]
+        clean = [{k: v for k, v in r.items() if not k.startswith("_")} | {"machine_stalls": stalls,
+                                                                           "machine": machine} for r in rows]
         args.json.write_text(json.dumps(clean, indent=1))
         print(f"json: {args.json}")
     return 0

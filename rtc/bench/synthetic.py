@@ -15,7 +15,7 @@ import numpy as np
 
 from engines import ModelMetadata, PreprocessParams, normalise_reference, save_linear
 
-__all__ = ["SyntheticKit", "make_kit", "pupil_frame", "write_config"]
+__all__ = ["SyntheticKit", "make_kit", "pupil_frame", "reference_frames", "write_config"]
 
 
 @dataclass(frozen=True)
@@ -47,6 +47,17 @@ def pupil_frame(p: int, flux: float = 1e4) -> np.ndarray:
     disc = (np.hypot(y, x) <= (p - 4) / 2.0).astype(np.float64) * (1.0 + 0.1 * np.cos(x / 3.0))
     frame = np.block([[disc, disc * 1.05], [disc * 0.95, disc]])
     return (frame * flux / frame.sum()).astype(np.float32)
+
+
+def reference_frames(reference: np.ndarray, n: int = 32, flux: float = 2e4, seed: int = 0) -> list[np.ndarray]:
+    """``n`` camera frames of a flat wavefront: a model's normalised reference at ``flux`` photons, photon noise.
+
+    What a loop sees on a calibration source: the modes it reconstructs stay at noise level, so a benchmark
+    can run the loop closed with every safety check on without the integrator running away.
+    """
+    rng = np.random.default_rng(seed)
+    mean = np.clip(np.asarray(reference, np.float64), 0.0, None) * flux
+    return [rng.poisson(mean).astype(np.float32) for _ in range(n)]
 
 
 def make_kit(directory: str | Path, p: int = 24, n_modes: int = 100, n_act: int = 24, seed: int = 0,

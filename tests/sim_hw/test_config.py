@@ -46,3 +46,14 @@ def test_unknown_config_name_lists_the_shipped_ones(tmp_path):
     p = tmp_path / "mine.toml"
     p.write_text('name = "mine"\n[dm]\nn_act = 12\n')
     assert load_sim_config(p).dm.n_act == 12
+
+
+def test_an_empty_config_is_a_bench_that_builds(tmp_path):
+    from sim_hw import build_bench
+
+    path = tmp_path / "empty.toml"
+    path.write_text("")
+    cfg = load_sim_config(path)
+    bench = build_bench(cfg)
+    assert bench.modes.n_modes == cfg.modes.n_modes == 140
+    assert bench.modes.basis_id == "custom-fourier-140-v1"

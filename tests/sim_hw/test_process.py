@@ -130,3 +130,99 @@ def test_lockstep_process_applies_the_command_one_and_a_half_frames_after_mid_ex
     changed = [not np.array_equal(f, frames[0]) for f in frames]
     # Computed from frame 2 (centre 2.5 T) -> applied at 4.0 T: frames 0-3 flat, frames 4+ see the poke.
     assert changed == [False, False, False, False, True, True, True]
+
+
+def test_a_restarted_sim_reuses_its_leftover_streams_so_readers_stay_attached(shm):
+    assert _spawn("small", "--frames", "2", "--no-truth").wait(timeout=60) == 0
+    ino = (shm / "camwfs.im.shm").stat().st_ino
+    cam = streams.StreamReader("camwfs")       # a daemon that outlives the simulator
+    proc = _spawn("small", "--frames", "3", "--no-truth", "--wait-reader", "60")
+    try:
+        first = cam.read(timeout=30.0)
+        assert proc.wait(timeout=60) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert (shm / "camwfs.im.shm").stat().st_ino == ino and cam.reopens == 0 and first.cnt0 >= 3
+    cam.close()
+
+
+@pytest.mark.parametrize("text, key", [
+    ('[streams]\ncamera = "../evil"\n', "streams.camera"),
+    ('[streams]\nscience = "dm00disp"\n', "streams.science"),
+    ("[modes]\nn_modes = 150\n", "modes.n_modes"),
+])
+def test_config_errors_come_before_any_stream_is_made(shm, tmp_path, capsys, text, key):
+    from sim_hw.cli import main
+
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    assert main([str(path), "--frames", "1"]) == 2
+    err = capsys.readouterr().err
+    assert key in err and "Traceback" not in err
+    assert list(shm.iterdir()) == []
+
+
+def test_unreadable_configs_are_clear_errors(shm, tmp_path, capsys):
+    from sim_hw.cli import main
+
+    (tmp_path / "latin1.toml").write_bytes('name = "caf\xe9"\n'.encode("latin-1"))
+    (tmp_path / "folder.toml").mkdir()
+    assert main([str(tmp_path / "latin1.toml"), "--frames", "1"]) == 2
+    assert "not UTF-8" in capsys.readouterr().err
+    assert main([str(tmp_path / "folder.toml"), "--frames", "1"]) == 2
+    assert "is a directory" in capsys.readouterr().err
+    assert list(shm.iterdir()) == []
+
+
+def test_realtime_clock_warns_once_when_it_cannot_keep_the_rate(shm, caplog):
+    import logging
+
+    from sim_hw import load_sim_config
+    from sim_hw.process import SimProcess
+
+    cfg = load_sim_config("small", {"timing": {"frame_rate_hz": 50000.0, "dm_timeout_s": 0.01}})
+    proc = SimProcess(cfg, clock="realtime", truth=False)
+    with caplog.at_level(logging.WARNING, logger="sim_hw.process"):
+        stats = proc.run(frames=40)
+    assert stats.frames == 40 and stats.overruns > 10
+    warnings = [r for r in caplog.records if "realtime clock behind" in r.getMessage()]
+    assert len(warnings) == 1 and "50000 frames/s" in warnings[0].getMessage()
+
+
+def test_output_streams_removed_or_truncated_under_the_sim_are_made_again(shm):
+    proc = _spawn("small", "--clock", "realtime", "--no-truth", "--set", "timing.frame_rate_hz=100.0")
+    path = shm / "camwfs.im.shm"
+
+    def advancing(timeout=20.0):
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            try:
+                s = streams.Stream.open("camwfs")
+            except streams.StreamError:
+                time.sleep(0.05)
+                continue
+            c0 = s.cnt0
+            time.sleep(0.1)
+            moved = s.cnt0 > c0
+            s.close()
+            if moved:
+                return
+        raise AssertionError(f"camwfs does not advance; rtc sim {proc.poll()}")
+
+    try:
+        _wait_for(path, proc)
+        size = path.stat().st_size
+        advancing()
+        os.unlink(path)
+        advancing()             # a new file (the sim looks every second), written on
+        os.truncate(path, 1000)
+        advancing()             # no SIGBUS: the write saw the size, a whole new file replaced it
+        assert path.stat().st_size == size
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=20) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()

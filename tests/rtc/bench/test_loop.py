@@ -1,4 +1,5 @@
-"""Smoke test of ``rtc bench loop``: a few hundred frames, JSON rows with the documented keys."""
+"""``rtc bench loop``: the shipped configs as shipped (safety on), every posted frame accounted for, overhead that
+includes the writes after the DM post; a few hundred frames, JSON rows with the documented keys."""
 
 from __future__ import annotations
 
@@ -9,23 +10,44 @@ import pytest
 from rtc.bench import loop as bench_loop
 
 
+def test_the_benchmark_changes_only_names_sockets_cpus_and_loop_on(tmp_path):
+    from rtc.daemon.config import load_loop_config
+
+    over = bench_loop.bench_overrides(tmp_path, "t", 1000, 0.0, 5.0, 1, 50)
+    assert set(over) == {"name", "input", "dm", "controller", "control", "realtime"}
+    assert over["controller"] == {"loop_on_at_start": True} and set(over["dm"]) == {"prefix"}
+    for name, path in bench_loop.SHIPPED.items():
+        shipped, bench = load_loop_config(path), load_loop_config(path, over)
+        assert bench.safety == shipped.safety and bench.safety.enabled, name
+        assert bench.dm.stroke_um == shipped.dm.stroke_um > 0 and bench.dm.m2c == shipped.dm.m2c
+        assert bench.controller.limit_nm == shipped.controller.limit_nm
+        assert bench.controller.gain == shipped.controller.gain and bench.engine == shipped.engine
+
+
 @pytest.mark.bench
 @pytest.mark.slow
-def test_bench_loop_writes_json_rows(tmp_path):
+def test_bench_loop_accounts_for_every_posted_frame(tmp_path):
     out = tmp_path / "b.json"
     rc = bench_loop.main(["--frames", "300", "--warmup", "50", "--rates", "500", "--engines", "linear",
                           "--probe-s", "0.4", "--in-process", "--json", str(out)])
     assert rc == 0
     rows = json.loads(out.read_text())
     assert [r["case"] for r in rows] == ["linear@500Hz", "linear@in-process"]
+    for r in rows:
+        terms = r["warmup_frames"] + r["frames"] + r["missed_frames"] + r["errors"] + r["unread"]
+        assert r["accounted"] and r["posted"] == terms == 350, r
+        assert r["safety"] is True and r["config"].endswith("small_linear.toml")
+        assert r["overrides"]["controller"] == {"loop_on_at_start": True}
+        # overhead = total - inference + the secondary writes (each >= 0), so never below total - inference
+        assert r["secondary_median_us"] > 0 and r["overhead_median_us"] >= r["overhead_to_post_median_us"] > 0
     inproc = rows[1]  # camera and loop in one thread: every frame processed, none missed
-    assert inproc["frames"] == 300 and inproc["missed_frames"] == 0 and inproc["overhead_median_us"] > 0
+    assert (inproc["frames"], inproc["missed_frames"], inproc["warmup_frames"], inproc["unread"]) == (300, 0, 50, 0)
     r = rows[0]
-    for key in ("case", "rate_hz", "engine", "median_us", "p99_us", "p999_us", "max_us", "missed_frames", "frames"):
+    for key in ("case", "rate_hz", "engine", "median_us", "p99_us", "p999_us", "max_us", "missed_frames", "frames",
+                "trips", "inference_median_us"):
         assert key in r
     # a loaded shared machine may make the loop miss frames: only the bookkeeping is checked here
     assert r["engine"] == "linear" and r["rate_hz"] == 500 and r["frames"] > 0
-    assert r["frames"] + r["missed_frames"] <= 350
     assert 0 < r["median_us"] <= r["p99_us"] <= r["max_us"]
     assert out.with_suffix(".png").exists()
     stalls = r["machine_stalls"]  # the same-run baseline: both probes, on the loop's CPU
@@ -34,3 +56,4 @@ def test_bench_loop_writes_json_rows(tmp_path):
 
 def test_bench_loop_usage_errors():
     assert bench_loop.main(["--engines", "gpu"]) == 2
+    assert bench_loop.main(["--frames", "0"]) == 2
