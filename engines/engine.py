@@ -68,7 +68,9 @@ def load_engine(path: str | Path, provider: str = "auto", precision: str = "auto
     provider : str
         "auto" (TensorRT -> CUDA -> CPU), "tensorrt", "cuda", "cpu" or a full ORT provider name.
     precision : str
-        "auto", "fp32", "fp16" or "int8".
+        "auto", "fp32", "fp16" or "int8". "auto" on the CPU with an ``X_fp32.onnx`` that has an ``X_int8.onnx``
+        sibling (FP32 with an int8 linear path) picks the faster of the two if the sibling is accurate within its
+        stored bound on this CPU (:mod:`engines.variants`).
     **options
         Passed to the engine (``threads``, ``warmup``, ``spin`` for OnnxEngine).
 
@@ -81,6 +83,7 @@ def load_engine(path: str | Path, provider: str = "auto", precision: str = "auto
     """
     from engines.linear_engine import LinearEngine
     from engines.onnx_engine import OnnxEngine, resolve_provider
+    from engines.variants import int8_sibling, select_cpu_variant
 
     path = Path(path)
     if path.is_dir():
@@ -97,7 +100,11 @@ def load_engine(path: str | Path, provider: str = "auto", precision: str = "auto
     if not path.exists():
         raise ModelFileError(f"{path}: no such model file")
     if path.suffix == ".onnx":
-        return OnnxEngine(path, provider=provider, precision=precision, **options)
+        engine = OnnxEngine(path, provider=provider, precision=precision, **options)
+        sibling = int8_sibling(path) if precision == "auto" and engine.provider == "CPUExecutionProvider" else None
+        if sibling is not None and engine.metadata.precision == "fp32":  # the faster accurate CPU file, measured
+            return select_cpu_variant(engine, sibling, lambda p: OnnxEngine(p, provider=provider, **options))
+        return engine
     if path.suffix == ".npz":
         return LinearEngine(path, **options)
     raise ModelFileError(f"{path}: unknown model type {path.suffix!r}; expected .onnx (CNN) or .npz (linear)")

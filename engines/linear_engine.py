@@ -19,10 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
-from engines.errors import InputShapeError, MetadataError, ModelFileError
+from engines.errors import InputShapeError, LowFluxError, MetadataError, ModelFileError
 from engines.metadata import ModelMetadata, ReferenceOutputs, default_reference_inputs
 
-__all__ = ["LinearEngine", "save_linear"]
+__all__ = ["LinearEngine", "FoldedLinear", "save_linear"]
 
 
 def save_linear(path: str | Path, control_matrix: np.ndarray, metadata: ModelMetadata,
@@ -129,6 +129,23 @@ class LinearEngine:
         # all pixels valid: skip the gather (one fewer pass over the frame)
         self._idx = None if idx.size == n_in and np.array_equal(idx, np.arange(n_in)) else idx
         self._xv = np.empty(idx.size, np.float32)
+        self._x_in = np.zeros(self.input_shape, np.float32)  # input_buffer
+
+    @property
+    def input_buffer(self) -> np.ndarray:
+        """A (4, P, P) float32 buffer of the engine's own: fill it, then :meth:`run_bound` (no checks per call)."""
+        return self._x_in
+
+    def run_bound(self, out: np.ndarray) -> np.ndarray:
+        """:meth:`run` on :attr:`input_buffer`, into ``out`` ((n_modes,) float32, not checked): the same bits."""
+        if self._idx is None:
+            return np.dot(self.control_matrix, self._x_in.reshape(-1), out=out)
+        np.take(self._x_in.reshape(-1), self._idx, out=self._xv)
+        return np.dot(self.control_matrix, self._xv, out=out)
+
+    def folded(self, pre) -> FoldedLinear:
+        """This reconstructor with the preprocessing ``pre`` (an :class:`engines.Preprocessor`) folded in."""
+        return FoldedLinear(self, pre)
 
     def run(self, x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """Reconstruct one preprocessed frame: ``out = control_matrix @ x.ravel()[valid_index]``.
@@ -171,3 +188,59 @@ class LinearEngine:
 
     def __repr__(self) -> str:
         return f"LinearEngine({self.path.name}, {self.input_shape} -> {self.n_modes})"
+
+
+class FoldedLinear:
+    """Preprocessing + control matrix as one affine map of the raw frame: ``y = (R' d) * (image_norm / flux) - b``.
+
+    The preprocessing (:mod:`engines.preprocess`) is linear in the dark-subtracted frame ``d`` except for the
+    division by its flux, a scalar: ``x = crop(d) * s - ref``, ``s = image_norm / flux``, so
+    ``R x_valid = (R' d) * s - R ref_valid`` with ``R'`` the control matrix scattered onto the raw pixels
+    (zero columns for unused ones; (n_modes, H*W)) and ``b = R ref_valid``, both computed in float64 and
+    stored float32. Not the same bits as preprocess-then-MVM: the sums run in another order (float32 round-off,
+    a few ulp of the largest term; ``tests/engines/test_linear_engine.py`` bounds it). The flux, its
+    threshold and the LowFluxError are exactly the preprocessor's.
+
+    Parameters
+    ----------
+    engine : LinearEngine
+    pre : engines.Preprocessor
+    """
+
+    def __init__(self, engine: LinearEngine, pre) -> None:
+        prm = pre.params
+        h, w = prm.frame_shape
+        if tuple(engine.input_shape) != tuple(pre.input_shape):
+            raise InputShapeError(f"preprocessor output {pre.input_shape} != engine input {engine.input_shape}")
+        self.engine, self.pre = engine, pre
+        src_index = pre._index  # raw pixel of every (4, P, P) input pixel
+        inner = pre._inner.astype(bool)
+        cols = engine.valid_index
+        keep = inner[cols]  # a valid column in the zero border reads 0 whatever the frame: drops out
+        cm = engine.control_matrix.astype(np.float64)
+        folded = np.zeros((engine.n_modes, h * w), np.float64)
+        np.add.at(folded.T, src_index[cols[keep]], cm[:, keep].T)
+        self.matrix = np.ascontiguousarray(folded, dtype=np.float32)
+        ref = pre._ref_flat.astype(np.float64)  # reference crops x image_norm, border zero
+        self.bias = (cm @ ref[cols]).astype(np.float32)
+
+    def run_raw(self, raw: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """Reconstruct one raw frame into ``out`` ((n_modes,) float32); LowFluxError as the preprocessor's."""
+        pre = self.pre
+        prm = pre.params
+        if raw.shape != prm.frame_shape:
+            raise InputShapeError(f"raw frame shape {raw.shape} != {prm.frame_shape} (camera ROI changed?)")
+        if prm.dark is not None:
+            src = np.subtract(raw.reshape(-1), prm.dark.reshape(-1), out=pre._work, casting="unsafe")
+        elif raw.dtype == np.float32 and raw.flags.c_contiguous:
+            src = raw.reshape(-1)
+        else:
+            src = pre._work
+            np.copyto(src, raw.reshape(-1), casting="unsafe")
+        flux = float(np.dot(src, pre._fluxw))
+        if not (flux > prm.min_flux) or flux != flux or flux == float("inf"):
+            raise LowFluxError(f"frame flux {flux:.4g} <= min_flux {prm.min_flux:.4g} (source lost or shutter "
+                               "closed?); frame skipped", flux)
+        np.dot(self.matrix, src, out=out)
+        np.multiply(out, float(prm.image_norm) / flux, out=out)
+        return np.subtract(out, self.bias, out=out)

@@ -145,6 +145,12 @@ class ModelMetadata:
                              self.code_version, self.precision, self.kind, self.preprocess, dict(self.extra),
                              reference)
 
+    def with_extra(self, **items: object) -> ModelMetadata:
+        """Copy with ``items`` added to :attr:`extra`."""
+        return ModelMetadata(self.input_shape, self.n_modes, self.basis_id, self.training_data_hash,
+                             self.code_version, self.precision, self.kind, self.preprocess,
+                             {**self.extra, **items}, self.reference)
+
     def to_props(self) -> dict[str, str]:
         """One string (JSON) per field, for ONNX ``metadata_props``."""
         return {

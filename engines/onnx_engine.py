@@ -37,9 +37,11 @@ _ALIASES = {
 _ORDER = ("TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider")
 _HEAVY = {"Conv", "ConvTranspose", "MatMul", "Gemm", "FusedConv", "FusedMatMul", "FusedGemm", "MatMulInteger",
           "ConvInteger", "QLinearConv", "QLinearMatMul", "DynamicQuantizeMatMul", "MatMulIntegerToFloat",
-          "NhwcFusedConv", "QGemm"}
+          "NhwcFusedConv", "QGemm", "MatMulNBits"}
 _INT8_OPS = {"MatMulInteger", "ConvInteger", "QLinearConv", "QLinearMatMul", "DynamicQuantizeMatMul",
-             "MatMulIntegerToFloat", "QGemm"}
+             "MatMulIntegerToFloat", "QGemm", "MatMulNBits"}
+_WEIGHT_ONLY_OPS = {"MatMulNBits"}
+"""Quantized weights, float activations: ORT dequantizes blocks on the fly (or runs int8 kernels at accuracy level 4)."""
 _DTYPE = {"float": "fp32", "float16": "fp16", "bfloat16": "bf16", "int8": "int8", "uint8": "int8"}
 
 
@@ -205,6 +207,7 @@ class OnnxEngine:
             sess.run(None, {self._in_name: self._x})
             events = json.loads(Path(sess.end_profiling()).read_text())
         kinds: dict[str, int] = {}
+        int8_ops: set[str] = set()
         providers = set()
         for ev in events:
             args = ev.get("args", {})
@@ -215,6 +218,8 @@ class OnnxEngine:
                 # quantized ops report float data inputs (they quantize internally): classify by op name
                 types = {_DTYPE.get(t, t) for d in args["input_type_shape"][:2] for t in d}
                 quantized = args["op_name"] in _INT8_OPS or "int8" in types
+                if quantized:
+                    int8_ops.add(args["op_name"])
                 kind = "int8" if quantized else "fp16" if "fp16" in types else min(types)
                 kinds[kind] = kinds.get(kind, 0) + 1
         stored = self.metadata.precision
@@ -222,6 +227,8 @@ class OnnxEngine:
             return "fp16 (TensorRT fp16 enabled, per-layer choice)" if self._trt_fp16 else "fp32 (TensorRT)"
         if not kinds:
             return stored
+        if "int8" in kinds and int8_ops <= _WEIGHT_ONLY_OPS:
+            return f"fp32 + int8 weights on {kinds['int8']} MatMul (linear path, MatMulNBits), rest fp32"
         if "int8" in kinds:
             return f"int8 ({kinds['int8']} quantized ops, rest fp32)"
         if set(kinds) == {"fp32"}:
@@ -260,6 +267,17 @@ class OnnxEngine:
             return self._y[0].copy()
         if out.shape != (self.n_modes,) or out.dtype != np.float32:
             raise InputShapeError(f"out must be float32 ({self.n_modes},), got {out.dtype} {out.shape}")
+        np.copyto(out, self._y[0])
+        return out
+
+    @property
+    def input_buffer(self) -> np.ndarray:
+        """The (4, P, P) float32 array IO binding reads: fill it, then :meth:`run_bound` (no input copy)."""
+        return self._x[0]
+
+    def run_bound(self, out: np.ndarray) -> np.ndarray:
+        """:meth:`run` on what :attr:`input_buffer` holds, into ``out`` ((n_modes,) float32, not checked)."""
+        self._sess.run_with_iobinding(self._io)
         np.copyto(out, self._y[0])
         return out
 

@@ -1,4 +1,5 @@
-"""Export a trained :class:`CnnReconstructor` to ONNX (FP32, FP16, optionally int8) with metadata and validation.
+"""Export a trained :class:`CnnReconstructor` to ONNX (FP32, FP16, optionally FP32 with an int8 linear path) with
+metadata and validation.
 
 Where it sits: checkpoint (``trainer.py``) -> :func:`export_onnx` -> ``model_fp32.onnx`` / ``model_fp16.onnx``
 (/ ``model_int8.onnx``) + ``export_report.json`` -> :func:`engines.load_engine` in the daemon.
@@ -205,7 +206,8 @@ def export_onnx(model: CnnReconstructor, metadata: ModelMetadata, out_dir: str |
     x_val : (N, 4, P, P) float32, optional
         Validation frames (preprocessed); default 16 seeded standard-normal frames.
     fp16, int8 : bool
-        Also write the FP16 file / an int8 dynamically quantized (MatMul/Gemm weights) file.
+        Also write the FP16 file / the FP32 file with its linear path in 8 bits (``model_int8.onnx``, see
+        :mod:`engines.training.quantize`; its metadata stores the accuracy bound the loader checks).
     opset : int
         ONNX opset.
 
@@ -250,14 +252,6 @@ def export_onnx(model: CnnReconstructor, metadata: ModelMetadata, out_dir: str |
         errors["fp16_weights_vs_fp32"] = relative_rms_error(_ort_run(p16, x_val), y32)
         errors["fp16_arithmetic_vs_fp32_torch"] = relative_rms_error(fp16_arithmetic_estimate(model, x_val), y_torch)
         files["fp16"] = str(p16)
-    if int8:
-        from onnxruntime.quantization import QuantType, quantize_dynamic
-
-        p8 = out_dir / "model_int8.onnx"
-        quantize_dynamic(str(p32), str(p8), weight_type=QuantType.QInt8, per_channel=True,
-                         op_types_to_quantize=["MatMul", "Gemm"], extra_options={"MatMulConstBOnly": True})
-        errors["int8_vs_fp32"] = relative_rms_error(_ort_run(p8, x_val), y32)
-        files["int8"] = str(p8)
     extra = dict(metadata.extra)
     extra.update({"export_errors": errors, "model_config": model.config,
                   "linear_truncation_error": model.linear.truncation_error})
@@ -270,6 +264,14 @@ def export_onnx(model: CnnReconstructor, metadata: ModelMetadata, out_dir: str |
         ref = ReferenceOutputs(x_ref, _ort_run(Path(path), x_ref), reference_rtol(prec),
                                "onnxruntime CPUExecutionProvider")
         write_onnx_metadata(Path(path), base.with_precision(prec).with_reference(ref))
+    if int8:  # fp32 with the linear path's weights in 8 bits (MatMulNBits), its accuracy bound measured here
+        from engines.training.quantize import make_int8_sibling
+
+        p8 = out_dir / "model_int8.onnx"
+        got = make_int8_sibling(p32, p8, x_val)
+        if got is not None:
+            errors.update({k: v for k, v in got.items() if k != "accuracy_bound_rel"})
+            files["int8"] = str(p8)
     report = {"files": files, "errors": errors, "input_shape": list(shape), "n_modes": model.n_modes,
               "n_validation_frames": len(x_val)}
     (out_dir / "export_report.json").write_text(json.dumps(report, indent=2))

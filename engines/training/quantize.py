@@ -18,7 +18,7 @@ import numpy as np
 import onnx
 from onnx import helper, numpy_helper
 
-__all__ = ["LINEAR_PATH_PREFIX", "quantize_linear_path", "quantize_blocks"]
+__all__ = ["LINEAR_PATH_PREFIX", "accuracy_bound", "make_int8_sibling", "quantize_linear_path", "quantize_blocks"]
 
 LINEAR_PATH_PREFIX = "/linear/"
 """Node-name prefix torch.onnx gives the ``linear`` submodule of :class:`engines.training.CnnReconstructor`."""
@@ -51,7 +51,7 @@ def dequantize_blocks(q: np.ndarray, scale: np.ndarray, k: int) -> np.ndarray:
 
 
 def quantize_linear_path(src: str | Path, dst: str | Path, *, block_size: int = 32, accuracy_level: int = 4,
-                         min_weights: int = 4096) -> list[str]:
+                         min_weights: int = 256) -> list[str]:
     """Write ``dst``: ``src`` with every linear-path MatMul of at least ``min_weights`` constant weights in 8 bits.
 
     Returns the names of the replaced nodes (empty: nothing to quantise, ``dst`` not written). Metadata
@@ -88,3 +88,55 @@ def quantize_linear_path(src: str | Path, dst: str | Path, *, block_size: int = 
         model.opset_import.append(helper.make_opsetid("com.microsoft", 1))
     onnx.save(model, str(dst))
     return replaced
+
+
+def accuracy_bound(measured_max: float) -> float:
+    """The relative error (vs fp32) an int8-linear-path file may show at load: twice what was measured when it
+    was written, at least 0.5 % (another CPU's int8 kernels round differently), at most 2 % (beyond that the
+    variant is not worth its speed for a reconstructor)."""
+    return float(min(max(2.0 * measured_max, 5e-3), 2e-2))
+
+
+def _max_rel(a: np.ndarray, b: np.ndarray) -> float:
+    a = np.asarray(a, np.float64).reshape(len(a), -1)
+    b = np.asarray(b, np.float64).reshape(len(b), -1)
+    return float(np.max(np.linalg.norm(a - b, axis=1) / np.maximum(np.linalg.norm(b, axis=1), 1e-12)))
+
+
+def make_int8_sibling(fp32_path: str | Path, dst: str | Path, x: np.ndarray) -> dict | None:
+    """Write ``dst``, the int8-linear-path variant of the FP32 file ``fp32_path`` (which must carry metadata), with
+    its own metadata: precision ``int8``, ``variant_of = "fp32"``, the accuracy bound from its error on the
+    preprocessed frames ``x`` (N, 4, P, P), and reference outputs on the FP32 file's reference inputs.
+
+    Returns ``{"int8_vs_fp32": mean relative error, "int8_vs_fp32_max": max, "accuracy_bound_rel": bound}``, or
+    None when the model has no linear-path MatMul to quantise (nothing written).
+    """
+    import onnxruntime as ort
+
+    from engines.metadata import ReferenceOutputs, reference_rtol
+    from engines.onnx_engine import OnnxEngine, write_onnx_metadata
+
+    fp32_path, dst = Path(fp32_path), Path(dst)
+    if not quantize_linear_path(fp32_path, dst):
+        return None
+    meta = OnnxEngine(fp32_path, provider="cpu", warmup=0).metadata
+    so = ort.SessionOptions()
+    so.log_severity_level = 3
+
+    def run(path: Path, frames: np.ndarray) -> np.ndarray:
+        sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+        name = sess.get_inputs()[0].name
+        return np.concatenate([sess.run(None, {name: np.ascontiguousarray(f[None])})[0] for f in frames])
+
+    x = np.asarray(x, np.float32)
+    y32, y8 = run(fp32_path, x), run(dst, x)
+    rel = np.linalg.norm(y8 - y32, axis=1) / np.maximum(np.linalg.norm(y32, axis=1), 1e-12)
+    errors = {"int8_vs_fp32": float(rel.mean()), "int8_vs_fp32_max": _max_rel(y8, y32)}
+    x_ref = meta.reference.x if meta.reference is not None else x[:4]
+    ref = ReferenceOutputs(np.ascontiguousarray(x_ref, np.float32), run(dst, x_ref), reference_rtol("int8"),
+                           "onnxruntime CPUExecutionProvider")
+    bound = accuracy_bound(errors["int8_vs_fp32_max"])
+    extra = {**meta.extra, "export_errors": {**meta.extra.get("export_errors", {}), **errors}}
+    write_onnx_metadata(dst, meta.with_precision("int8").with_reference(ref).with_extra(
+        **extra, variant_of="fp32", accuracy_bound_rel=bound))
+    return {**errors, "accuracy_bound_rel": bound}

@@ -22,7 +22,9 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="output directory (model_fp32.onnx, model_fp16.onnx, ...)")
     p.add_argument("--data", type=Path, help="dataset directory for validation frames")
     p.add_argument("--n-val", type=int, default=256, help="validation frames (default 256)")
-    p.add_argument("--int8", action="store_true", help="also write model_int8.onnx (dynamic int8 MatMul/Gemm)")
+    p.add_argument("--int8", action="store_true",
+                   help="also write model_int8.onnx: fp32 with the linear path in 8 bits (MatMulNBits), picked on "
+                        "the CPU when it is faster and within its stored accuracy bound there")
     p.add_argument("--no-fp16", action="store_true", help="skip the FP16 file")
     p.add_argument("--fp16-tol", type=float, default=2e-3, help="max FP16-vs-FP32 relative rms error (2e-3)")
     p.add_argument("--ort-tol", type=float, default=1e-5, help="max ORT-vs-torch relative rms error (1e-5)")

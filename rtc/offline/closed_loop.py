@@ -96,7 +96,9 @@ def load_system(system: str, sim: str, models_dir: str = "") -> Any:
 
     suffix, _ = SYSTEMS[system]
     path = (Path(models_dir) if models_dir else MODELS_DIR) / f"{Path(sim).stem}_{suffix}"
-    return load_engine(path, provider="cpu", **({"threads": 1} if path.suffix == ".onnx" else {}))
+    # fp32 pinned: a sweep must not depend on which file the loader finds faster on this machine today
+    opts = {"threads": 1, "precision": "fp32"} if path.suffix == ".onnx" else {}
+    return load_engine(path, provider="cpu", **opts)
 
 
 def high_order_factors(n_modes: int, factor: float) -> np.ndarray | None:

@@ -39,6 +39,8 @@ def ship(summary: dict, dest: str | Path, name: str, command: str, *, ran_as: st
              f"{name}_linear_unmod.npz": out / "linear_unmod.npz"}
     if "fp16" in summary["export"]["files"]:
         files[f"{name}_cnn_fp16.onnx"] = Path(summary["export"]["files"]["fp16"])
+    if "int8" in summary["export"]["files"]:  # fp32 + int8 linear path: the CPU loader's faster accurate choice
+        files[f"{name}_cnn_int8.onnx"] = Path(summary["export"]["files"]["int8"])
     if (out / "linear_mod.npz").exists():
         files[f"{name}_linear_mod.npz"] = out / "linear_mod.npz"
     for target, src in files.items():

@@ -68,6 +68,7 @@ class ExportSection:
 
     fp16: bool = True
     int8: bool = False
+    """Also the fp32 file with its linear path in 8 bits (engines/training/quantize.py), with its accuracy bound."""
     n_validation_frames: int = field(default=256, metadata=bounds(1))
     """Frames (from the dataset's last chunk) for the ORT/FP16 validation."""
 
