@@ -32,7 +32,7 @@ from rtc.offline.progress import Progress
 from rtc.offline.screens import (
     draw_log_uniform,
     mode_frequencies,
-    out_of_band_residual,
+    out_of_band_residuals,
     power_law_coefficients,
 )
 from rtc.offline.sensing import basis_id_of
@@ -79,6 +79,15 @@ class DatagenConfig:
     are pure noise, and the relative loss (gradient ~ 1/rms) would teach the network to damp its output."""
     out_of_band_fraction: float = field(default=0.0, metadata=bounds(0.0, 1.0))
     """rms of an out-of-band residual (orthogonal to every mode) as a fraction of the in-band rms."""
+    closed_loop_fraction: float = field(default=0.0, metadata=bounds(0.0, 1.0))
+    """Fraction of samples drawn like a closed-loop residual: rms log-uniform in ``closed_loop_rms_nm`` and the
+    power law times an integrator's rejection ``k**2 / (k**2 + kc**2)`` (kc log-uniform in
+    ``closed_loop_corner_cpp``), so the low orders are attenuated (PSD ~ k**(index+2) below kc). 0: none, and
+    the random stream (and the dataset hash) of a chunk is exactly the one without this option."""
+    closed_loop_rms_nm: tuple[float, float] = field(default=(10.0, 150.0), metadata=bounds(0.0, lo_open=True))
+    """In-band rms range (nm, log-uniform) of the closed-loop samples."""
+    closed_loop_corner_cpp: tuple[float, float] = field(default=(2.0, 25.0), metadata=bounds(0.0, lo_open=True))
+    """Range (cycles/pupil, log-uniform) of the rejection corner kc: loop bandwidth / (wind speed / D)."""
     modulated: bool = False
     """Sense with the modulated pyramid instead (default: the unmodulated one the CNN is for)."""
 
@@ -87,6 +96,10 @@ class DatagenConfig:
             raise ValueError(f"rms_nm: lower bound {self.rms_nm[0]} above upper {self.rms_nm[1]}")
         if self.rms_focus_nm[0] > self.rms_focus_nm[1]:
             raise ValueError(f"rms_focus_nm: lower bound {self.rms_focus_nm[0]} above upper {self.rms_focus_nm[1]}")
+        for name in ("closed_loop_rms_nm", "closed_loop_corner_cpp"):
+            lo, hi = getattr(self, name)
+            if lo > hi:
+                raise ValueError(f"{name}: lower bound {lo} above upper {hi}")
         if self.psd_index[0] > self.psd_index[1] or self.magnitude[0] > self.magnitude[1]:
             raise ValueError("psd_index and magnitude ranges must be (low, high)")
 
@@ -129,28 +142,35 @@ class SampleDrawer:
         psd_index: np.ndarray,
         magnitude: np.ndarray,
         out_of_band_fraction: float = 0.0,
+        corner_cpp: np.ndarray | None = None,
     ) -> dict[str, np.ndarray]:
-        """Sense one sample per entry of ``rms_nm`` (with its index and magnitude; NaN magnitude = noiseless).
+        """Sense one sample per entry of ``rms_nm`` (with its index and magnitude; NaN magnitude = noiseless;
+        ``corner_cpp``: closed-loop rejection corner per sample, 0 = open loop, see ``power_law_coefficients``).
 
         Returns
         -------
         dict with x (n, 4, P, P) float32, y (n, n_modes) float32 nm, rms_nm, magnitude, psd_index (float32).
         """
         n = len(rms_nm)
-        y = power_law_coefficients(rng, self.freqs_cpp, rms_nm, psd_index).astype(np.float32)
+        y = power_law_coefficients(rng, self.freqs_cpp, rms_nm, psd_index, corner_cpp).astype(np.float32)
         x = np.empty((n, *self.sensor.input_shape), np.float32)
+        extra = None
+        if out_of_band_fraction > 0:  # all maps in one batched projection
+            extra = out_of_band_residuals(rng, self.sensor.phase, self.pupil,
+                                          out_of_band_fraction * np.asarray(rms_nm, np.float64))
         for k in range(n):
-            extra = None
-            if out_of_band_fraction > 0:
-                extra = out_of_band_residual(rng, self.sensor.phase, self.pupil, out_of_band_fraction * rms_nm[k])
-            self.sensor.sense(y[k], float(magnitude[k]), rng, out=x[k], extra_opd_nm=extra)
-        return {
+            self.sensor.sense(y[k], float(magnitude[k]), rng, out=x[k],
+                              extra_opd_nm=None if extra is None else extra[k])
+        out = {
             "x": x,
             "y": y,
             "rms_nm": np.asarray(rms_nm, np.float32),
             "magnitude": np.asarray(magnitude, np.float32),
             "psd_index": np.asarray(psd_index, np.float32),
         }
+        if corner_cpp is not None:
+            out["closed_loop_corner_cpp"] = np.asarray(corner_cpp, np.float32)
+        return out
 
     def draw(self, rng: np.random.Generator, n: int, cfg: DatagenConfig) -> dict[str, np.ndarray]:
         """``n`` random samples following ``cfg``'s distributions."""
@@ -158,6 +178,11 @@ class SampleDrawer:
         if cfg.rms_focus_fraction > 0:  # only then: the default keeps the random stream of older datasets
             focus = draw_log_uniform(rng, cfg.rms_focus_nm[0], cfg.rms_focus_nm[1], n)
             rms = np.where(rng.random(n) < cfg.rms_focus_fraction, focus, rms)
+        corner = None
+        if cfg.closed_loop_fraction > 0:  # only then, as above
+            closed = rng.random(n) < cfg.closed_loop_fraction
+            rms = np.where(closed, draw_log_uniform(rng, *cfg.closed_loop_rms_nm, n), rms)
+            corner = np.where(closed, draw_log_uniform(rng, *cfg.closed_loop_corner_cpp, n), 0.0)
         index = rng.uniform(cfg.psd_index[0], cfg.psd_index[1], n)
         u = rng.random(n)
         lo, hi = cfg.magnitude
@@ -166,7 +191,7 @@ class SampleDrawer:
             cap = np.minimum(self.sensor.magnitude_for_noise(cfg.max_noise_to_signal * rms), hi)
             mag = np.where(cap >= lo, lo + (cap - lo) * u, np.nan)
         mag[rng.random(n) < cfg.noiseless_fraction] = np.nan
-        return self.make(rng, rms, index, mag, cfg.out_of_band_fraction)
+        return self.make(rng, rms, index, mag, cfg.out_of_band_fraction, corner)
 
 
 def _basis_frequencies(modes: Any) -> np.ndarray | None:
@@ -231,11 +256,15 @@ def _make_chunk(task: tuple[int, str]) -> tuple[int, int]:
 
 
 def _generator_description(sim: str, sim_overrides: dict | None, cfg: DatagenConfig, sensor: Any) -> dict:
+    data = to_dict(cfg)
+    if not cfg.closed_loop_fraction:  # keep the description (and the dataset hash) of datasets made without it
+        for key in ("closed_loop_fraction", "closed_loop_rms_nm", "closed_loop_corner_cpp"):
+            data.pop(key)
     return {
         "kind": "simulated",
         "sim": str(sim),
         "sim_overrides": sim_overrides or {},
-        "data": to_dict(cfg),
+        "data": data,
         "sensor": "modulated" if cfg.modulated else "unmodulated",
         "image_norm": float(sensor.params.image_norm),
         "reference_sha256": _array_sha(sensor.params.reference),

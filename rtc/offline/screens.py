@@ -18,6 +18,7 @@ __all__ = [
     "draw_log_uniform",
     "power_law_coefficients",
     "out_of_band_residual",
+    "out_of_band_residuals",
 ]
 
 # Floor on the frequency used for weighting (cycles/pupil): keeps tip/tilt-like modes (whose measured frequency
@@ -72,9 +73,14 @@ def draw_log_uniform(rng: np.random.Generator, lo: float, hi: float, n: int) -> 
 
 
 def power_law_coefficients(
-    rng: np.random.Generator, freqs_cpp: np.ndarray, rms_nm: np.ndarray, index: np.ndarray
+    rng: np.random.Generator, freqs_cpp: np.ndarray, rms_nm: np.ndarray, index: np.ndarray,
+    corner_cpp: np.ndarray | None = None,
 ) -> np.ndarray:
     """Gaussian modal coefficients with PSD ``k**index``, each row scaled to exactly ``rms_nm``.
+
+    With ``corner_cpp`` (per sample, cycles/pupil; 0 = open loop) the PSD is multiplied by the rejection of an
+    integrator on frozen-flow turbulence, ``k**2 / (k**2 + corner**2)``: a closed-loop residual, ``k**(index+2)``
+    (flat or rising) below the corner, the open-loop power law above it.
 
     Parameters
     ----------
@@ -93,6 +99,9 @@ def power_law_coefficients(
     rms_nm = np.asarray(rms_nm, dtype=np.float64)
     index = np.asarray(index, dtype=np.float64)
     weights = np.asarray(freqs_cpp, dtype=np.float64)[None, :] ** (index[:, None] / 2.0)
+    if corner_cpp is not None:
+        k = np.asarray(freqs_cpp, dtype=np.float64)[None, :]
+        weights = weights / np.sqrt(1.0 + (np.asarray(corner_cpp, dtype=np.float64)[:, None] / k) ** 2)
     a = rng.standard_normal(weights.shape) * weights
     norm = np.linalg.norm(a, axis=1, keepdims=True)
     return a * (rms_nm[:, None] / np.maximum(norm, 1e-300))
@@ -101,21 +110,33 @@ def power_law_coefficients(
 def out_of_band_residual(
     rng: np.random.Generator, phase: np.ndarray, pupil: np.ndarray, rms_nm: float
 ) -> np.ndarray:
-    """A white OPD map with every modal component removed, scaled to ``rms_nm`` over the pupil.
+    """One map of :func:`out_of_band_residuals`: shape (N, N), float32, nm (zero outside the pupil)."""
+    return out_of_band_residuals(rng, phase, pupil, np.array([rms_nm]))[0]
 
-    Projection uses the orthonormality of the basis (unit rms over the pupil pixels): ``c_i = mean(phase_i w)``.
+
+def out_of_band_residuals(
+    rng: np.random.Generator, phase: np.ndarray, pupil: np.ndarray, rms_nm: np.ndarray
+) -> np.ndarray:
+    """White OPD maps with every modal component removed, each scaled to its ``rms_nm`` over the pupil.
+
+    Projection uses the orthonormality of the basis (unit rms over the pupil pixels): ``c_i = mean(phase_i w)``,
+    for all maps at once in float32 (two GEMMs over the pupil pixels: ~1 ms a map at MagAO-X size, where a
+    per-map float64 projection cost ~70 ms).
 
     Returns
     -------
-    ndarray, shape (N, N), float32, nm (zero outside the pupil)
+    ndarray, shape (n, N, N), float32, nm (zero outside the pupil)
     """
     mask = np.asarray(pupil) > 0
+    rms_nm = np.asarray(rms_nm, dtype=np.float64).reshape(-1)
+    out = np.zeros((rms_nm.size, *mask.shape), np.float32)
     n_pix = int(mask.sum())
-    if rms_nm <= 0 or n_pix == 0:
-        return np.zeros(mask.shape, np.float32)
-    w = rng.standard_normal(mask.shape) * mask
-    flat = phase.reshape(phase.shape[0], -1)
-    coeffs = flat @ w.ravel() / n_pix
-    resid = (w.ravel() - coeffs @ flat).reshape(mask.shape) * mask
-    rms = np.sqrt((resid[mask] ** 2).mean())
-    return (resid * (rms_nm / max(rms, 1e-30))).astype(np.float32)
+    if n_pix == 0 or not np.any(rms_nm > 0):
+        return out
+    flat = np.ascontiguousarray(np.asarray(phase)[:, mask], dtype=np.float32)  # (n_modes, n_pix)
+    w = rng.standard_normal((rms_nm.size, n_pix), dtype=np.float32)
+    w -= ((w @ flat.T) / n_pix) @ flat
+    rms = np.sqrt(np.mean(np.square(w, dtype=np.float64), axis=1))
+    w *= (rms_nm / np.maximum(rms, 1e-30)).astype(np.float32)[:, None]
+    out[:, mask] = w
+    return out

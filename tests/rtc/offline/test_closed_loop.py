@@ -6,7 +6,15 @@ import json
 
 import pytest
 
-from rtc.offline.closed_loop import RunSpec, SweepConfig, plot, run_one, summarise, sweep, table
+from rtc.offline.closed_loop import (
+    RunSpec,
+    SweepConfig,
+    plot,
+    run_one,
+    summarise,
+    sweep,
+    table,
+)
 
 
 @pytest.fixture(autouse=True)

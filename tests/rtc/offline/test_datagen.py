@@ -184,3 +184,56 @@ def test_rms_focus_fraction_moves_samples_into_the_focus_range_and_zero_keeps_th
                                   drawer.draw(np.random.default_rng(1), 50, base)["rms_nm"])
     with pytest.raises(ValueError, match="rms_focus_nm"):
         DatagenConfig(rms_focus_nm=(800.0, 20.0))
+
+
+def test_closed_loop_fraction_attenuates_low_orders_and_zero_keeps_the_old_draw(tmp_path):
+    drawer = SampleDrawer(SimSensor(FakeBench(), modulated=False))
+    base = DatagenConfig(noiseless_fraction=1.0, psd_index=(-2.0, -2.0))
+    closed = DatagenConfig(noiseless_fraction=1.0, psd_index=(-2.0, -2.0), closed_loop_fraction=1.0,
+                           closed_loop_rms_nm=(10.0, 150.0), closed_loop_corner_cpp=(4.0, 4.0))
+    s = drawer.draw(np.random.default_rng(2), 400, closed)
+    assert s["rms_nm"].min() >= 10 and s["rms_nm"].max() <= 150
+    np.testing.assert_allclose(np.linalg.norm(s["y"], axis=1), s["rms_nm"], rtol=1e-5)
+    assert np.all(s["closed_loop_corner_cpp"] == 4.0)
+    # per-mode power normalised by the sample's rms: the rejection k^2/(k^2+16) divides the lowest-k modes'
+    # share by much more than the highest-k ones'
+    f = drawer.freqs_cpp
+    lo, hi = f <= f.min() + 1e-6, f >= f.max() - 1e-6
+    def share(y):
+        p = (y / np.linalg.norm(y, axis=1, keepdims=True)) ** 2
+        return p[:, lo].mean() / p[:, hi].mean()
+    ratio_open = share(drawer.draw(np.random.default_rng(2), 400, base)["y"])
+    expected = (f.min() ** 2 / (f.min() ** 2 + 16)) / (f.max() ** 2 / (f.max() ** 2 + 16))
+    assert share(s["y"]) / ratio_open == pytest.approx(expected, rel=0.25)
+    half = drawer.draw(np.random.default_rng(2), 400, DatagenConfig(noiseless_fraction=1.0, closed_loop_fraction=0.5))
+    assert np.mean(half["closed_loop_corner_cpp"] > 0) == pytest.approx(0.5, abs=0.08)
+    # fraction 0 (the default): exactly the old samples, no extra aux, the old dataset description
+    off = DatagenConfig(noiseless_fraction=1.0, psd_index=(-2.0, -2.0), closed_loop_fraction=0.0,
+                        closed_loop_rms_nm=(1.0, 2.0))
+    a, b = (drawer.draw(np.random.default_rng(1), 30, c) for c in (off, base))
+    assert sorted(a) == sorted(b) and "closed_loop_corner_cpp" not in a
+    for key in a:
+        np.testing.assert_array_equal(a[key], b[key])
+    m_off, m_base = _gen(tmp_path / "off", off), _gen(tmp_path / "base", base)
+    assert "closed_loop_fraction" not in m_off["generator"]["data"] and m_off["hash"] == m_base["hash"]
+    assert _gen(tmp_path / "cl", closed)["generator"]["data"]["closed_loop_fraction"] == 1.0
+    with pytest.raises(ValueError, match="closed_loop_rms_nm"):
+        DatagenConfig(closed_loop_rms_nm=(150.0, 10.0))
+
+
+def test_out_of_band_residuals_are_orthogonal_to_the_modes_and_have_the_requested_rms():
+    from rtc.offline.screens import out_of_band_residuals
+
+    sensor = SimSensor(FakeBench(), modulated=False)
+    drawer = SampleDrawer(sensor)
+    maps = out_of_band_residuals(np.random.default_rng(0), sensor.phase, drawer.pupil, np.array([0.0, 3.0, 30.0]))
+    mask = drawer.pupil > 0
+    assert maps.shape == (3, *mask.shape) and maps.dtype == np.float32
+    assert np.all(maps[:, ~mask] == 0) and np.all(maps[0] == 0)
+    np.testing.assert_allclose(np.sqrt((maps[:, mask] ** 2).mean(axis=1)), [0.0, 3.0, 30.0], rtol=1e-5)
+    coeffs = sensor.phase.reshape(sensor.n_modes, -1) @ maps.reshape(3, -1).T / mask.sum()
+    assert np.abs(coeffs).max() < 1e-4 * 30
+    s = drawer.draw(np.random.default_rng(0), 20, DatagenConfig(noiseless_fraction=1.0, out_of_band_fraction=0.5))
+    plain = drawer.draw(np.random.default_rng(0), 20, DatagenConfig(noiseless_fraction=1.0))
+    np.testing.assert_array_equal(s["y"], plain["y"])  # out-of-band content does not change the targets
+    assert not np.array_equal(s["x"], plain["x"])
