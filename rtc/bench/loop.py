@@ -318,17 +318,18 @@ def _histogram(rows: list[dict], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(rows), figsize=(4.5 * len(rows), 3.5), squeeze=False)
+    fig, axes = plt.subplots(1, len(rows), figsize=(4.5 * len(rows), 3.5), squeeze=False, sharex=True)
+    top = max(max(float(np.percentile(r["_total_us"], 99.99)), 1.0) for r in rows if len(r["_total_us"])) * 1.1
+    bins = np.linspace(0, top, 120)  # one x range for every panel: cases compare at a glance
     for ax, r in zip(axes[0], rows):
         v = r["_total_us"]
-        ax.hist(v, bins=np.linspace(0, max(float(np.percentile(v, 99.99)), 1.0) * 1.1, 120), log=True,
-                label=f"{r['frames']} frames")
+        ax.hist(v, bins=bins, log=True, label=f"{r['frames']} frames")
         for qv, ls, name in ((r["median_us"], "-", "median"), (r["p99_us"], "--", "p99"),
                              (r["p999_us"], ":", "p99.9")):
             ax.axvline(qv, color="k", ls=ls, lw=0.8, label=f"{name} {qv:.0f} µs")
-        ax.set_title(f"{r['case']} (safety on, {r['missed_frames']} missed)")
+        ax.set_title(f"{r['case']} (safety on, {r['missed_frames']} missed)", fontsize=9)
         ax.set_xlabel("WFS frame write -> DM post (µs)")
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=7, loc="upper right")
     axes[0][0].set_ylabel("frames")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
