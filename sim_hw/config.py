@@ -198,8 +198,9 @@ class StreamsConfig:
     dm: str = "dm00disp"
     science: str = "camsci"
     truth: str = "simtruth"
-    # fast circular buffer of the camera stream: a recorder that falls behind catches up from it
-    camera_cbsize: int = field(default=16, metadata=bounds(0, 4096))
+    # circular buffer of the camera stream: a recorder that falls behind catches up from it (256 frames = 128 ms at
+    # 2 kHz, as the daemon's outputs; a 16-frame buffer lost 125 of 20,000 frames on a loaded 2-core machine)
+    camera_cbsize: int = field(default=256, metadata=bounds(0, 4096))
 
     def __post_init__(self):
         # the streams package's own name rule (letters, digits, _ . + -; no path separators)

@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from rtc.bench.machine import describe, header_lines
+from rtc.bench.peer_args import add_peer_arguments
 from rtc.paths import CONFIGS_DIR
 from streams import CLOCK_ISIO
 
@@ -66,6 +67,7 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--telemetry-hz", type=float, default=5.0, help="telemetry PUB rate of the daemon (default 5)")
     p.add_argument("--probe-s", type=float, default=10.0,
                    help="seconds of the machine baseline probes on the loop CPU before the cases (0: skip; default 10)")
+    add_peer_arguments(p)
     return p
 
 
@@ -355,6 +357,10 @@ def _print_table(rows: list[dict]) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = _build_parser().parse_args(argv)
+    if args.peer:  # rtc.bench.peer drives our side through this module: it runs in its own process (no cycle)
+        import subprocess
+
+        return subprocess.call([sys.executable, "-m", "rtc.bench.peer", *(sys.argv[1:] if argv is None else argv)])
     rates = [float(r) for r in args.rates.split(",") if r]
     names = [e.strip() for e in args.engines.split(",") if e.strip()]
     bad = [n for n in names if n not in SHIPPED]

@@ -57,3 +57,10 @@ def test_bench_loop_accounts_for_every_posted_frame(tmp_path):
 def test_bench_loop_usage_errors():
     assert bench_loop.main(["--engines", "gpu"]) == 2
     assert bench_loop.main(["--frames", "0"]) == 2
+
+
+def test_peer_option_hands_over_to_rtc_bench_peer(monkeypatch):
+    calls = []
+    monkeypatch.setattr("subprocess.call", lambda cmd: calls.append(cmd) or 0)
+    assert bench_loop.main(["--peer", "pyrtc", "--frames", "10"]) == 0
+    assert calls[0][1:] == ["-m", "rtc.bench.peer", "--peer", "pyrtc", "--frames", "10"]
