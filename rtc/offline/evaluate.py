@@ -199,16 +199,16 @@ def plot_dynamic_range(result: dict[str, Any], path: Any) -> None:
     styles = ["-", "--", ":", "-."]
     names = list(dict.fromkeys(r["case"] for r in result["cases"]))
     mags = result["magnitudes"]
-    cmap = plt.get_cmap("viridis")
+    palette = ["tab:blue", "tab:orange", "tab:red", "tab:purple", "tab:brown", "tab:olive"]
     fig, ax = plt.subplots(figsize=(10, 5))
     for r in result["cases"]:
         im = mags.index(r["magnitude"])
-        colour = "black" if r["magnitude"] is None else cmap(im / max(len(mags) - 1, 1))
+        colour = "black" if r["magnitude"] is None else palette[(im - (None in mags)) % len(palette)]
         label = f"{r['case']}, {'noiseless' if r['magnitude'] is None else 'mag %g' % r['magnitude']}"
         ax.plot(result["rms_nm"], r["rel_error_median"], styles[names.index(r["case"]) % 4], color=colour,
                 marker="o", ms=3, label=label)
-    ax.axhline(0.25, color="grey", lw=0.8)
-    ax.axhline(0.4, color="grey", lw=0.8, ls="--")
+    ax.axhline(0.25, color="grey", lw=0.8, label="0.25 (design goal)")
+    ax.axhline(0.4, color="grey", lw=0.8, ls="--", label="0.4")
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel("input wavefront rms (nm)")
