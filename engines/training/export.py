@@ -137,6 +137,36 @@ def _drop_cast_round_trips(m: onnx.ModelProto) -> int:
     return removed
 
 
+COMPACT_MIN_WEIGHTS = 4096
+"""FP32-computed weights at least this large are stored FP16 in the FP16 file (a Cast restores FP32 at load)."""
+
+
+def compact_fp32_weights(m16: onnx.ModelProto, min_weights: int = COMPACT_MIN_WEIGHTS) -> int:
+    """Store the big FP32 initializers of the FP32-kept nodes (linear path, dense head) as FP16 + a Cast to FP32.
+
+    The arithmetic stays FP32 (what :func:`fp32_modules` is for); only the stored weights are rounded, which costs
+    ~5e-4 relative per weight and halves a file whose weights sit mostly in those nodes (the MagAO-X CNN: 25 MB
+    -> 13 MB). The anchor stays FP32 and is recomputed afterwards by :func:`_reanchor`. Returns how many
+    initializers were converted.
+    """
+    from onnx import TensorProto, helper, numpy_helper
+
+    keep = {"anchor"}
+    casts, converted = [], 0
+    for init in m16.graph.initializer:
+        if init.data_type != TensorProto.FLOAT or init.name in keep or int(np.prod(init.dims)) < min_weights:
+            continue
+        w = numpy_helper.to_array(init)
+        name = init.name
+        init.CopyFrom(numpy_helper.from_array(w.astype(np.float16), f"{name}__fp16"))
+        casts.append(helper.make_node("Cast", [f"{name}__fp16"], [name], to=TensorProto.FLOAT,
+                                      name=f"{name}__to_fp32"))
+        converted += 1
+    for i, node in enumerate(casts):
+        m16.graph.node.insert(i, node)
+    return converted
+
+
 def _reanchor(m16: onnx.ModelProto, scale_nm: float, shape: tuple[int, ...]) -> None:
     """Shift the FP32 ``anchor`` initializer of ``m16`` so the FP16 model maps a zero frame to exactly 0.
 
@@ -247,6 +277,7 @@ def export_onnx(model: CnnReconstructor, metadata: ModelMetadata, out_dir: str |
         keep = fp32_node_names(m32, fp32_modules(model))
         m16 = convert_float_to_float16(m32, keep_io_types=True, node_block_list=keep)
         _drop_cast_round_trips(m16)
+        compact_fp32_weights(m16)
         _reanchor(m16, model.residual_scale_nm, shape)
         onnx.save(m16, str(p16))
         errors["fp16_weights_vs_fp32"] = relative_rms_error(_ort_run(p16, x_val), y32)

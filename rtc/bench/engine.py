@@ -213,7 +213,7 @@ def main(argv: list[str] | None = None) -> int:
                 for prec in ("fp32", "fp16", "int8"):
                     if prec == "int8" and prov != "CPUExecutionProvider":
                         continue
-                    eng = load_engine(rep["files"][prec], provider=prov, **opts)
+                    eng = load_engine(rep["files"][prec], provider=prov, precision=prec, **opts)  # this file
                     record(f"cnn-{prec}-file", size, eng.provider, eng.precision_executed,
                            time_engine(eng.run, x, out, args.iters),
                            error_vs_fp32=rep["errors"].get({"fp16": "fp16_weights_vs_fp32",
@@ -227,8 +227,11 @@ def main(argv: list[str] | None = None) -> int:
                     print(f"rtc bench engine: {path}: {exc}", file=sys.stderr)
                     return 1
                 x = rng.standard_normal(eng.input_shape).astype(np.float32)
-                record(f"model:{Path(path).name}", f"{eng.input_shape[1]}px", eng.provider, eng.precision_executed,
-                       time_engine(eng.run, x, np.empty(eng.n_modes, np.float32), args.iters))
+                chosen = getattr(eng, "selection", None)  # precision "auto": the loader's pick on this CPU
+                label = f"model:{Path(path).name}" + (f"->{Path(eng.path).name}" if chosen else "")
+                record(label, f"{eng.input_shape[1]}px", eng.provider, eng.precision_executed,
+                       time_engine(eng.run, x, np.empty(eng.n_modes, np.float32), args.iters),
+                       **({"selection": chosen} if chosen else {}))
     if args.json:
         args.json.write_text(json.dumps([r | {"machine": machine} for r in results], indent=1))
         print(f"wrote {len(results)} cases to {args.json}")

@@ -167,3 +167,23 @@ def test_fp16_file_keeps_head_linear_path_and_output_arithmetic_fp32_without_rou
     assert np.abs(e16.run(np.zeros(SHAPE, np.float32))).max() < 1e-5
     assert report["errors"]["fp16_arithmetic_vs_fp32_torch"] < 10 * FP16_TOL
     assert numpy_helper.to_array(next(t for t in m16.graph.initializer if t.name == "anchor")).dtype == np.float32
+
+
+def test_compacted_fp16_file_keeps_fp32_arithmetic_and_accuracy(exported, tmp_path):
+    """FP16 storage of the FP32-kept weights (+ Cast): smaller file, same tolerance, zero frame still -> 0."""
+    from engines.training.export import _reanchor, compact_fp32_weights
+
+    out, _, x, _ = exported
+    m16 = onnx.load(str(out / "model_fp16.onnx"))
+    n = compact_fp32_weights(m16, min_weights=1)
+    assert n >= 2  # at least the linear path and the head weights
+    assert sum(node.op_type == "Cast" and node.name.endswith("__to_fp32") for node in m16.graph.node) == n
+    _reanchor(m16, 10.0, SHAPE)
+    path = tmp_path / "compact.onnx"
+    onnx.save(m16, str(path))
+    assert path.stat().st_size < (out / "model_fp16.onnx").stat().st_size
+    e = OnnxEngine(path, provider="cpu", warmup=0)
+    e32 = load_engine(out / "model_fp32.onnx", provider="cpu", precision="fp32")
+    a, b = e.run_batch(x), e32.run_batch(x)
+    assert np.mean(np.linalg.norm(a - b, axis=1) / np.linalg.norm(b, axis=1)) < FP16_TOL
+    assert np.abs(e.run(np.zeros(SHAPE, np.float32))).max() < 1e-3
