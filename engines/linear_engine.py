@@ -195,8 +195,9 @@ class FoldedLinear:
 
     The preprocessing (:mod:`engines.preprocess`) is linear in the dark-subtracted frame ``d`` except for the
     division by its flux, a scalar: ``x = crop(d) * s - ref``, ``s = image_norm / flux``, so
-    ``R x_valid = (R' d) * s - R ref_valid`` with ``R'`` the control matrix scattered onto the raw pixels
-    (zero columns for unused ones; (n_modes, H*W)) and ``b = R ref_valid``, both computed in float64 and
+    ``R x_valid = (R' d_used) * s - R ref_valid`` with ``R'`` the control matrix moved onto the raw pixels it
+    reads (``d_used``: one gather; as many columns as ``R``, a full (n_modes, H*W) matrix is slower: ~1.5x the
+    bytes) and ``b = R ref_valid``, both computed in float64 and
     stored float32. Not the same bits as preprocess-then-MVM: the sums run in another order (float32 round-off,
     a few ulp of the largest term; ``tests/engines/test_linear_engine.py`` bounds it). The flux, its
     threshold and the LowFluxError are exactly the preprocessor's.
@@ -220,7 +221,9 @@ class FoldedLinear:
         cm = engine.control_matrix.astype(np.float64)
         folded = np.zeros((engine.n_modes, h * w), np.float64)
         np.add.at(folded.T, src_index[cols[keep]], cm[:, keep].T)
-        self.matrix = np.ascontiguousarray(folded, dtype=np.float32)
+        self.pixels = np.unique(src_index[cols[keep]]).astype(np.intp)  # the raw pixels read (gathered first)
+        self.matrix = np.ascontiguousarray(folded[:, self.pixels], dtype=np.float32)
+        self._xv = np.empty(self.pixels.size, np.float32)
         ref = pre._ref_flat.astype(np.float64)  # reference crops x image_norm, border zero
         self.bias = (cm @ ref[cols]).astype(np.float32)
 
@@ -241,6 +244,7 @@ class FoldedLinear:
         if not (flux > prm.min_flux) or flux != flux or flux == float("inf"):
             raise LowFluxError(f"frame flux {flux:.4g} <= min_flux {prm.min_flux:.4g} (source lost or shutter "
                                "closed?); frame skipped", flux)
-        np.dot(self.matrix, src, out=out)
+        np.take(src, self.pixels, out=self._xv)
+        np.dot(self.matrix, self._xv, out=out)
         np.multiply(out, float(prm.image_norm) / flux, out=out)
         return np.subtract(out, self.bias, out=out)

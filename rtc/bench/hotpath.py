@@ -7,8 +7,10 @@ unmodulated frames for the CNN, modulated ones for ``small_linear_mod``. One :cl
 variant (``reference``, ``trimmed``, ``folded``: :mod:`rtc.daemon.loop`), each on its own streams; they run in
 alternating blocks of frames (the order rotating per block), so the load of this shared machine falls on every
 variant alike. Reported per engine and variant, from the loop's own stage ring (:mod:`rtc.daemon.timing`):
-median and p99 of ``preprocess``, ``inference``, ``control``, ``post`` and of their per-frame sums
-``pre+control+post`` and ``busy`` (the four), and ``ratio`` = median pre+control+post / the reference's. The
+median and p99 of ``wake``, ``preprocess``, ``inference``, ``control``, ``post`` and of the per-frame sums
+``pre+control+post``, ``wake+pre+control+post`` (in process ``wake`` is the end of the camera's write and the
+reader's copy, which the zero-copy read moves into ``preprocess``: compare this sum too) and ``busy`` (pre +
+inference + control + post), and ``ratio`` = median pre+control+post / the reference's. The
 control and post stages of the CNN case against the linear case show what inference leaves in the caches.
 """
 
@@ -33,7 +35,7 @@ CASES = {  # engine -> (shipped config, engine file, modulated frames)
     "linear": ("small_linear.toml", "small_linear_mod.npz", True),
     "linear_unmod": ("small_linear.toml", "small_linear_unmod.npz", False),
 }
-STAGE_KEYS = ("preprocess", "inference", "control", "post")
+STAGE_KEYS = ("wake", "preprocess", "inference", "control", "post")
 
 
 def _build_parser() -> argparse.ArgumentParser:
@@ -135,7 +137,8 @@ def run_engine(case: str, variants: list[str], frames: int, warmup: int, block: 
             pcp = st["preprocess"] + st["control"] + st["post"]
             row = {"engine": case, "variant": v, "frames": int(ring.shape[1]),
                    "stages": {k: _stats(x) for k, x in st.items()},
-                   "pre+control+post": _stats(pcp), "busy": _stats(pcp + st["inference"]),
+                   "pre+control+post": _stats(pcp), "wake+pre+control+post": _stats(pcp + st["wake"]),
+                   "busy": _stats(pcp + st["inference"]),
                    "last_trip": lp.last_trip, "errors": lp.errors, "loop_closed": lp.controller.closed,
                    "overwrites": getattr(lp.waiter.reader, "overwrites", 0),
                    "model": str(lp.cfg.engine.path), "precision_executed": lp.engine.precision_executed}
@@ -154,8 +157,8 @@ def run_engine(case: str, variants: list[str], frames: int, warmup: int, block: 
 
 
 def _print(rows: list[dict]) -> None:
-    head = (f"{'engine':<13}{'variant':<10}{'pre':>13}{'inference':>13}{'control':>13}{'post':>13}"
-            f"{'pre+ctl+post':>15}{'busy':>15}{'ratio':>7}  trip")
+    head = (f"{'engine':<13}{'variant':<10}{'wake':>11}{'pre':>11}{'inference':>13}{'control':>11}{'post':>11}"
+            f"{'pre+ctl+post':>14}{'wake+..post':>13}{'busy':>13}{'ratio':>7}  trip")
     print(head)
     print("  (median / p99, µs)")
 
@@ -165,9 +168,9 @@ def _print(rows: list[dict]) -> None:
     for r in rows:
         s = r["stages"]
         ratio = f"{r['ratio']:.2f}" if r["ratio"] is not None else "-"
-        print(f"{r['engine']:<13}{r['variant']:<10}{mp(s['preprocess']):>13}{mp(s['inference']):>13}"
-              f"{mp(s['control']):>13}{mp(s['post']):>13}{mp(r['pre+control+post']):>15}{mp(r['busy']):>15}"
-              f"{ratio:>7}  {r['last_trip'] or 'none'}")
+        print(f"{r['engine']:<13}{r['variant']:<10}{mp(s['wake']):>11}{mp(s['preprocess']):>11}"
+              f"{mp(s['inference']):>13}{mp(s['control']):>11}{mp(s['post']):>11}{mp(r['pre+control+post']):>14}"
+              f"{mp(r['wake+pre+control+post']):>13}{mp(r['busy']):>13}{ratio:>7}  {r['last_trip'] or 'none'}")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -113,6 +113,7 @@ class ModalController:
         self.limit_factors = np.ones(n, np.float32)
         self.zeropoint = np.zeros(n, np.float32)
         self.cmd = np.zeros(n, np.float32)
+        self._spare = np.zeros(n, np.float32)  # update_checked's other integrator buffer (ping-pong)
         self.limit_hits = np.zeros(n, np.int64)
         self.closed = False
         self.steps_left = -1  # -1: no step count; >0: close for that many frames then open
@@ -188,6 +189,47 @@ class ModalController:
             return False
         self.last_clipped = mfilt_update(self.cmd, modeval, self._zp_arg, self._gm, self._oml_arg, self._lim,
                                          self._nlim, self.limit_hits, self._tmp, self._mask, self._no_clip_below)
+        self.frames_closed += 1
+        if self.steps_left > 0:
+            self.steps_left -= 1
+            if self.steps_left == 0:
+                self.closed, self.steps_left = False, -1
+        return True
+
+    def update_checked(self, modeval: np.ndarray) -> bool | None:
+        """:meth:`update` with the engine output's NaN/Inf test folded into the clip test (loop closed only).
+
+        The step is computed into the spare buffer, so a non-finite ``modeval`` leaves the command untouched:
+        returns None then (refuse the frame), else True; the same bits as ``sq_norm`` check + :meth:`update`.
+        One difference, for absurd outputs only: the reference refuses ``modeval`` whose squared norm
+        overflows float32 (~1.8e19 nm^2); here it is the new command's (``gain`` times smaller modes pass).
+        """
+        new, tmp = self._spare, self._tmp
+        if self._zp_arg is None:
+            np.multiply(modeval, self._gm, out=tmp)
+        else:
+            np.subtract(modeval, self._zp_arg, out=tmp)
+            np.multiply(tmp, self._gm, out=tmp)
+        if self._oml_arg is None:
+            np.subtract(self.cmd, tmp, out=new)
+        else:
+            np.multiply(self.cmd, self._oml_arg, out=new)
+            np.subtract(new, tmp, out=new)
+        sq = float(np.dot(new, new))
+        if sq < self._no_clip_below:  # finite, and no mode at its limit (see mfilt_update)
+            n = 0
+        elif sq != sq or sq == float("inf"):
+            return None
+        else:  # the clip test of mfilt_update
+            np.abs(new, out=tmp)
+            np.greater(tmp, self._lim, out=self._mask)
+            n = int(np.count_nonzero(self._mask))
+            if n:
+                np.add(self.limit_hits, self._mask, out=self.limit_hits)
+                np.minimum(new, self._lim, out=new)
+                np.maximum(new, self._nlim, out=new)
+        self._spare, self.cmd = self.cmd, new
+        self.last_clipped = n
         self.frames_closed += 1
         if self.steps_left > 0:
             self.steps_left -= 1

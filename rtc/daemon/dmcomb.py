@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rtc.daemon.fastpath import project
+from rtc.daemon.fastpath import project, write_sum
 from rtc.errors import DaemonConfigError
 
 __all__ = ["load_m2c", "sum_channels", "DmCombiner"]
@@ -106,6 +106,7 @@ class DmCombiner:
         self._others_sum = np.zeros(shape, np.float32)
         self._abs = np.zeros(shape, np.float32)
         self._sat = np.zeros(shape, bool)
+        self._total_ok = False  # saturated_sum() left this frame's sum in ``total`` for post_sum()
         self.refresh_others()
 
     def refresh_others(self) -> bool:
@@ -130,10 +131,12 @@ class DmCombiner:
     def set_loop_command(self, m2c: np.ndarray, modecmd: np.ndarray) -> None:
         """Project the modal command onto the loop channel buffer (not yet posted)."""
         project(m2c, modecmd, self._loop_flat)
+        self._total_ok = False
 
     def zero_loop(self) -> None:
         """Loop channel to zero (the DM goes to flat + offsets at the next post)."""
         self.loop_cmd[:] = 0.0
+        self._total_ok = False
 
     def post(self, atime_ns: int | None = None, trigger: tuple | None = None) -> None:
         """Write the channel sum (what the DM applies); it carries the input frame's atime and trigger.
@@ -173,6 +176,27 @@ class DmCombiner:
         np.abs(self._abs, out=self._abs)
         np.greater_equal(self._abs, stroke_um, out=self._sat)
         return int(np.count_nonzero(self._sat))
+
+
+    # ------------------------------------------------------------------ the trimmed hot path (RtcLoop)
+    def saturated_sum(self, stroke_um: float) -> int:
+        """:meth:`saturated`, keeping the pending sum in ``total`` for :meth:`post_sum` (one addition, not two)."""
+        np.add(self._others_sum, self.loop_cmd, out=self.total)
+        self._total_ok = True
+        if stroke_um <= 0:
+            return 0
+        np.abs(self.total, out=self._abs)
+        np.greater_equal(self._abs, stroke_um, out=self._sat)
+        return int(np.count_nonzero(self._sat))
+
+    def post_sum(self, atime_ns: int | None = None, trigger: tuple | None = None) -> None:
+        """:meth:`post`, the sum stored straight into the DM stream's mapping: the sum of :meth:`saturated_sum`
+        earlier in this frame when nothing changed since, else computed there."""
+        ok, self._total_ok = self._total_ok, False
+        if self.refresh_others() or not ok:
+            write_sum(self.combined, self._others_sum, self.loop_cmd, atime_ns, trigger)
+        else:
+            write_sum(self.combined, self.total, None, atime_ns, trigger)
 
 
 def _write(stream, data: np.ndarray, atime_ns: int | None, trigger: tuple | None) -> None:

@@ -11,6 +11,19 @@ Threading: :meth:`RtcLoop.run` runs in one thread (the daemon's main thread). Ot
 loop's buffers: they use the loop API below, whose requests run in the loop thread at the next frame boundary,
 or within :data:`~rtc.daemon.waiter.REQUEST_SLICE_S` when no frame comes, and hand a prepared engine over
 through one reference, swapped at a frame boundary. Everything the per-frame path touches is preallocated.
+
+Three implementations of the frame, chosen at construction (``RtcLoop(cfg, hotpath=...)``), with the same
+outputs: ``"reference"`` (:meth:`RtcLoop._step_reference`, the plain one, kept as the baseline of ``rtc bench
+hotpath`` and of the equality tests) and ``"trimmed"`` (:func:`rtc.daemon.hotpath.step_trimmed`, the default): the
+camera frame is used in place in the stream's mapping and checked for an overwrite after use (taken once more,
+then copied), the preprocessing writes straight into the engine's input buffer (ONNX Runtime's bound input),
+the NaN test of a closed loop is folded into the controller's clip test (ping-pong integrator buffers), and the
+DM sum is computed once and stored straight into the DM stream; ``tests/rtc/daemon/test_hotpath.py`` checks
+modeval, modecmd and the DM command bit for bit against the reference. ``"folded"`` adds, for a linear engine,
+the preprocessing folded into the control matrix (:class:`engines.linear_engine.FoldedLinear`: equal to
+float32 round-off, not bitwise; the ``wfsim`` frames still come from the preprocessor). Decision: the DM
+saturation check stays before the DM post in every variant: after it, a trip would reach the DM one frame
+later, to save three small ufuncs (its sum is shared with the post, so it costs little before).
 """
 
 from __future__ import annotations
@@ -19,6 +32,7 @@ import collections
 import logging
 import threading
 import time
+import types
 from pathlib import Path
 from typing import Callable
 
@@ -28,7 +42,8 @@ from engines import EngineError, LowFluxError
 from rtc.daemon.config import LoopConfig, resolve_path
 from rtc.daemon.controller import ModalController
 from rtc.daemon.dmcomb import load_m2c
-from rtc.daemon.fastpath import clock_ns, sq_norm, stage_times_us
+from rtc.daemon.fastpath import ZeroCopyReader, clock_ns, sq_norm, stage_times_us
+from rtc.daemon.hotpath import step_trimmed
 from rtc.daemon.loop_api import LoopApi
 from rtc.daemon.loopstreams import HEALTH_PERIOD_S, LoopStreams
 from rtc.daemon.model_check import LoopModelSpec, ModelCheckError, check_model
@@ -40,12 +55,15 @@ from rtc.daemon.waiter import REQUEST_SLICE_S, FrameWaiter, RequestsPending
 from rtc.errors import DaemonConfigError
 from streams import CLOCK_ISIO, StreamError
 
-__all__ = ["RtcLoop", "LOOP_STATES", "build_preprocessor", "open_engine"]
+__all__ = ["RtcLoop", "LOOP_STATES", "HOTPATHS", "build_preprocessor", "open_engine"]
 
 log = logging.getLogger(__name__)
 
 LOOP_STATES = ("INIT", "ACTIVE", "STOPPED", "CRASHED")
 """INIT (built, not running), ACTIVE (:meth:`RtcLoop.run` stepping), STOPPED (run returned), CRASHED (run raised)."""
+
+HOTPATHS = ("reference", "trimmed", "folded")
+"""Implementations of the frame (see the module docstring)."""
 
 INPUT_REMINDER_S = 60.0
 """While the input stream is lost, a reminder is logged this often (one line; the loss itself is logged once)."""
@@ -62,6 +80,8 @@ class RtcLoop(LoopApi):
         Use this engine instead of loading ``cfg.engine.path`` (tests, benchmark; not model-checked).
     m2c : ndarray, optional
         Use this modes-to-command matrix instead of loading ``cfg.dm.m2c``.
+    hotpath : str
+        One of :data:`HOTPATHS` (module docstring); "trimmed" by default.
 
     The loop API (what other threads may ask and read) is :class:`~rtc.daemon.loop_api.LoopApi`.
 
@@ -70,7 +90,13 @@ class RtcLoop(LoopApi):
     ``timer``, ``controller``, ``safety``, ``pre``, ``modeval``, ``streams``, ``reader``, ``m2c``.
     """
 
-    def __init__(self, cfg: LoopConfig, engine=None, m2c: np.ndarray | None = None) -> None:
+    def __init__(self, cfg: LoopConfig, engine=None, m2c: np.ndarray | None = None,
+                 hotpath: str = "trimmed") -> None:
+        if hotpath not in HOTPATHS:
+            raise DaemonConfigError(f"hotpath: {hotpath!r} is not one of {', '.join(HOTPATHS)}")
+        self.hotpath = hotpath
+        self.step = self._step_reference if hotpath == "reference" else types.MethodType(step_trimmed, self)
+        self._bound = (None, None, None, None)  # (engine, preprocessor, input buffer, folded linear)
         self.cfg = cfg
         self.state = "INIT"
         given = engine is not None
@@ -189,7 +215,12 @@ class RtcLoop(LoopApi):
         self.io = io
         r = io.reader
         self.raw = np.zeros(r.shape, r.dtype) if self.raw_mode else None
-        self.waiter = FrameWaiter(r, self.cfg.input.spin_us, self.cfg.input.trigger_timeout_s, self._has_requests)
+        self.waiter = FrameWaiter(self._wrap(r), self.cfg.input.spin_us, self.cfg.input.trigger_timeout_s,
+                                  self._has_requests)
+
+    def _wrap(self, reader):
+        """The reader the waiter uses: zero-copy on the trimmed path of a raw input, else the reader itself."""
+        return ZeroCopyReader(reader) if self.raw_mode and self.hotpath != "reference" else reader
 
     # ------------------------------------------------------------------ requests, in the loop thread
     def _apply_pending(self, idle: bool = False) -> None:
@@ -251,7 +282,11 @@ class RtcLoop(LoopApi):
         if pre is not None:
             self.pre = pre
 
-    def step(self) -> bool:
+    def step(self) -> bool:  # replaced per instance by _step_reference or hotpath.step_trimmed
+        """Wait for one frame (trigger timeout) and process it; returns False when no frame was processed."""
+        return self._step_reference()
+
+    def _step_reference(self) -> bool:
         """Wait for one frame (trigger timeout) and process it; returns False when no frame was processed.
 
         Requests submitted meanwhile are applied between the wake and the processing, so they take effect on
@@ -389,7 +424,7 @@ class RtcLoop(LoopApi):
             if self.raw_mode and (self.raw.shape, self.raw.dtype) != (r.shape, r.dtype):
                 self.raw = np.zeros(r.shape, r.dtype)
             self._missed_base = self.timer.missed_frames
-            self.waiter.reader = r
+            self.waiter.reader = self._wrap(r)
             self.waiter.forget()
             log.warning("input stream %r is back (inode %d); the loop stays open until `rtc ctl loop on`",
                         self.cfg.input.stream, r.stream.inode)

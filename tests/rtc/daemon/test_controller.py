@@ -115,3 +115,41 @@ def test_skipped_zero_point_and_leak_ufuncs_give_the_same_bits_as_the_full_formu
     c.set("leak", 0.1)  # a leak (or a zero point) brings its ufunc back
     c.set("zeropoint", np.full(n, 2.0, np.float32))
     assert c._zp_arg is c.zeropoint and c._oml_arg is not None
+
+
+@pytest.mark.parametrize("leak,zp", [(0.0, False), (0.02, False), (0.02, True)])
+def test_update_checked_gives_update_s_bits_and_refuses_nan(leak, zp):
+    """The trimmed step (ping-pong buffers, NaN test in the clip test) against sq_norm check + update."""
+    from rtc.daemon.fastpath import sq_norm
+
+    rng = np.random.default_rng(4)
+    a, b = _ctrl(n=50, gain=0.4, leak=leak, limit=30.0), _ctrl(n=50, gain=0.4, leak=leak, limit=30.0)
+    if zp:
+        z = rng.normal(0, 1, 50).astype(np.float32)
+        a.set("zeropoint", z)
+        b.set("zeropoint", z)
+    a.loop_on()
+    b.loop_on()
+    clipped = 0
+    for k in range(300):
+        m = rng.normal(0, 8, 50).astype(np.float32)  # drives modes to the 30 nm limit now and then
+        if k % 37 == 5:
+            m[k % 50] = np.nan if k % 2 else np.inf
+        ok_a = np.isfinite(sq_norm(m)) and a.update(m)
+        before = b.cmd.copy()
+        ok_b = b.update_checked(m)
+        assert (ok_b is None) == (not ok_a)
+        if ok_b is None:
+            assert b.cmd.tobytes() == before.tobytes()  # a refused frame leaves the command as it was
+        assert a.cmd.tobytes() == b.cmd.tobytes() and a.last_clipped == b.last_clipped
+        assert np.array_equal(a.limit_hits, b.limit_hits) and a.frames_closed == b.frames_closed
+        clipped += a.last_clipped
+    assert clipped > 0  # the clip branch ran
+
+
+def test_update_checked_counts_steps_like_update():
+    c = _ctrl()
+    c.step(2)
+    m = np.ones(4, np.float32)
+    assert c.update_checked(m) and c.closed
+    assert c.update_checked(m) and not c.closed

@@ -72,3 +72,42 @@ def test_load_m2c_checks(tmp_path):
         load_m2c(z, basis_id="zernike")
     with pytest.raises(DaemonConfigError, match="cannot read"):
         load_m2c(tmp_path / "missing.npy")
+
+
+def test_trimmed_sum_and_post_equal_saturated_and_post(shm):
+    """saturated_sum + post_sum (the trimmed hot path) against saturated + post, with operator channels."""
+    from streams import Stream
+
+    rng = np.random.default_rng(2)
+    made = []
+
+    def combiner(tag):
+        s = [Stream.create(f"{tag}{i}", (5, 5), np.float32) for i in range(4)]
+        made.extend(s)
+        return DmCombiner(s[1], [s[0], s[2]], s[3]), s
+
+    (ref, rs), (trim, ts) = combiner("r"), combiner("t")
+    m2c = rng.normal(0, 0.1, (25, 6)).astype(np.float32)
+    for k in range(12):
+        if k in (3, 7):  # an operator channel changes, once between the sum and the post
+            off = rng.normal(0, 0.3, (5, 5)).astype(np.float32)
+            rs[2].write(off)
+            if k == 3:
+                ts[2].write(off)
+        cmd = rng.normal(0, 3, 6).astype(np.float32)
+        for d in (ref, trim):
+            d.set_loop_command(m2c, cmd)
+        n_ref = ref.saturated(0.5)
+        assert trim.saturated_sum(0.5) == n_ref
+        if k == 7:
+            ts[2].write(off)
+        if k == 9:  # a trip zeroes the loop channel after the check
+            ref.zero_loop()
+            trim.zero_loop()
+        ref.post(atime_ns=k, trigger=(1, k, 0, 5))
+        trim.post_sum(atime_ns=k, trigger=(1, k, 0, 5))
+        assert rs[3].array.tobytes() == ts[3].array.tobytes(), k
+        assert rs[3].cnt0 == ts[3].cnt0 and rs[3].times()[0] == ts[3].times()[0]
+    assert n_ref >= 0
+    for s in made:
+        s.close()
