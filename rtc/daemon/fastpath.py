@@ -190,13 +190,16 @@ class ZeroCopyReader:
     def retake(self):
         """After an overwrite: wait for the writer to finish and take its newer frame (zero-copy again)."""
         self.overwrites += 1
+        self.reader.missed_frames += 1  # the overwritten frame is dropped unprocessed: frame accounting counts it
         return self.take(time.monotonic() + 0.1)
 
     def copy(self, out: np.ndarray):
         """A consistent copy of the newest frame (the reader's seqlock copy): the last resort."""
         self.overwrites += 1
         r = self.reader
-        r._last = r._s._mdq[Q_CNT0] - 1  # the newest frame counts as new (it is the one being retaken)
+        newest = r._s._mdq[Q_CNT0]
+        r.missed_frames += max(newest - r._last, 1)  # the dropped frame and any skipped since it
+        r._last = newest - 1  # the newest frame counts as new (it is the one being retaken)
         return r._take(out, time.monotonic() + 0.1)
 
 
