@@ -22,7 +22,7 @@ import typing
 from pathlib import Path
 from typing import Any, Literal, TypeVar, get_args, get_origin, get_type_hints
 
-__all__ = ["ConfigError", "bounds", "choices", "from_dict", "load", "parse_overrides", "to_dict", "replace_path"]
+__all__ = ["ConfigError", "bounds", "choices", "from_dict", "load", "parse_overrides", "to_dict", "replace_path", "toml_value"]
 
 T = TypeVar("T")
 
@@ -240,3 +240,14 @@ def _check_meta(meta: Any, value: Any, key: str) -> None:
             raise ConfigError(f"{name}: must be {op} {lo}, got {v!r}")
         if hi is not None and v > hi:
             raise ConfigError(f"{name}: must be <= {hi}, got {v!r}")
+
+
+def toml_value(v: object) -> str:
+    """A TOML literal for a config value (bool, number, string, list), for writing configs back."""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(toml_value(x) for x in v) + "]"
+    return '"' + str(v).replace("\\", "\\\\").replace('"', '\\"') + '"'

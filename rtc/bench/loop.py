@@ -31,6 +31,7 @@ import numpy as np
 
 from rtc.bench.machine import describe, header_lines
 from rtc.bench.peer_args import add_peer_arguments
+from rtc.bench.synthetic import paced
 from rtc.paths import CONFIGS_DIR
 from streams import CLOCK_ISIO
 
@@ -107,21 +108,10 @@ def _camera_writer(shm_dir: str, name: str, frames: list, rate_hz: float, n_fram
     s = Stream.create(name, frames[0].shape, np.float32)
     ready.set()
     start.wait(60)
-    period = int(round(1e9 / rate_hz))
-    spin_ns = int(spin_us * 1e3)
-    t0 = time.monotonic_ns() + 20_000_000
     late = 0
     n = len(frames)
-    for k in range(n_frames):
-        target = t0 + k * period
-        while True:
-            dt = target - time.monotonic_ns()
-            if dt <= 0:
-                break
-            if dt > spin_ns + 50_000:
-                time.sleep((dt - spin_ns) / 1e9)  # sleep most of the way, spin the last spin_us
-        if -dt > period:
-            late += 1
+    for k, is_late in paced(n_frames, rate_hz, spin_us):
+        late += is_late
         s.write(frames[k % n])
     result.put({"late_posts": late, "posted": n_frames})
     time.sleep(0.5)

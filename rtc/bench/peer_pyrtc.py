@@ -104,21 +104,12 @@ def _camera(name: str, signals: list, rate_hz: float, n_frames: int, cpu: int | 
     posted = np.zeros(n_frames, np.float64)
     ready.set()
     start.wait(120)
-    period = int(round(1e9 / rate_hz))
-    spin_ns = int(spin_us * 1e3)
-    t0 = time.monotonic_ns() + 20_000_000
+    from rtc.bench.synthetic import paced
+
     late = 0
     n = len(signals)
-    for k in range(n_frames):
-        target = t0 + k * period
-        while True:
-            dt = target - time.monotonic_ns()
-            if dt <= 0:
-                break
-            if dt > spin_ns + 50_000:
-                time.sleep((dt - spin_ns) / 1e9)
-        if -dt > period:
-            late += 1
+    for k, is_late in paced(n_frames, rate_hz, spin_us):
+        late += is_late
         s.write(signals[k % n], frame_id=k + 1)
         posted[k] = s.write_time  # after the post: off the latency path
     np.savez(out, t=posted, late=late)

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from conftree import toml_value
 from engines import ModelMetadata, PreprocessParams, normalise_reference, save_linear
 
 __all__ = ["SyntheticKit", "make_kit", "pupil_frame", "reference_frames", "write_config"]
@@ -101,20 +102,32 @@ def write_config(path: str | Path, kit: SyntheticKit, engine: str | Path | None 
             tables.setdefault(name, {}).update(values)
         else:
             top[name] = values
-    lines = [f"{k} = {_toml(v)}" for k, v in top.items()]
+    lines = [f"{k} = {toml_value(v)}" for k, v in top.items()]
     for name, values in tables.items():
         lines.append(f"\n[{name}]")
-        lines += [f"{k} = {_toml(v)}" for k, v in values.items()]
+        lines += [f"{k} = {toml_value(v)}" for k, v in values.items()]
     path = Path(path)
     path.write_text("\n".join(lines) + "\n")
     return path
 
 
-def _toml(v: object) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, (int, float)):
-        return repr(v)
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml(x) for x in v) + "]"
-    return '"' + str(v).replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
+def paced(n_frames: int, rate_hz: float, spin_us: float):
+    """Yield (k, late) at an absolute cadence of ``rate_hz`` from 20 ms from now: sleep most of the way to each
+    post time, spin the last ``spin_us``; ``late`` is whether frame k is more than one period behind (a camera
+    post the loop could not have prevented)."""
+    import time
+
+    period = int(round(1e9 / rate_hz))
+    spin_ns = int(spin_us * 1e3)
+    t0 = time.monotonic_ns() + 20_000_000
+    for k in range(n_frames):
+        target = t0 + k * period
+        while True:
+            dt = target - time.monotonic_ns()
+            if dt <= 0:
+                break
+            if dt > spin_ns + 50_000:
+                time.sleep((dt - spin_ns) / 1e9)
+        yield k, -dt > period

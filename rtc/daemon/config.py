@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import conftree
-from conftree import bounds, choices
+from conftree import bounds, choices, toml_value
 
 __all__ = ["InputConfig", "EngineConfig", "PreprocessConfig", "ControllerConfig", "DmConfig", "OutputsConfig",
            "SafetyConfig", "ControlConfig", "RealtimeConfig", "LoopConfig", "load_loop_config", "resolve_path",
@@ -212,20 +212,12 @@ def write_loop_config(src: str | Path, out: str | Path, overrides: dict | None =
     for section, key in PATH_KEYS:
         if data[section].get(key):
             data[section][key] = str(resolve_path(cfg, data[section][key]).resolve())
-    lines = [f"# {Path(src).name} with overrides {overrides or {}}", f"name = {_toml(data.pop('name'))}"]
+    lines = [f"# {Path(src).name} with overrides {overrides or {}}", f"name = {toml_value(data.pop('name'))}"]
     for section, values in data.items():
         lines.append(f"\n[{section}]")
-        lines += [f"{k} = {_toml(v)}" for k, v in values.items() if v is not None]
+        lines += [f"{k} = {toml_value(v)}" for k, v in values.items() if v is not None]
     out = Path(out)
     out.write_text("\n".join(lines) + "\n")
     return load_loop_config(out)
 
 
-def _toml(v: object) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, (int, float)):
-        return repr(v)
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml(x) for x in v) + "]"
-    return '"' + str(v).replace("\\", "\\\\").replace('"', '\\"') + '"'

@@ -13,8 +13,10 @@ or within :data:`~rtc.daemon.waiter.REQUEST_SLICE_S` when no frame comes, and ha
 through one reference, swapped at a frame boundary. Everything the per-frame path touches is preallocated.
 
 Three implementations of the frame, chosen at construction (``RtcLoop(cfg, hotpath=...)``), with the same
-outputs: ``"reference"`` (:meth:`RtcLoop._step_reference`, the plain one, kept as the baseline of ``rtc bench
-hotpath`` and of the equality tests) and ``"trimmed"`` (:func:`rtc.daemon.hotpath.step_trimmed`, the default): the
+outputs: ``"reference"`` (:meth:`RtcLoop._step_reference`, the plain one and the default, the baseline of ``rtc
+bench hotpath`` and of the equality tests) and ``"trimmed"`` (:func:`rtc.daemon.hotpath.step_trimmed`, opt-in: it
+equals the reference bit for bit frame by frame in the tests, but the shipped CNN loop on ``rtc sim`` in lockstep
+did not converge with it, 887-909 nm closed against 970 nm open, cause not found yet): the
 camera frame is used in place in the stream's mapping and checked for an overwrite after use (taken once more,
 then copied), the preprocessing writes straight into the engine's input buffer (ONNX Runtime's bound input),
 the NaN test of a closed loop is folded into the controller's clip test (ping-pong integrator buffers), and the
@@ -81,7 +83,7 @@ class RtcLoop(LoopApi):
     m2c : ndarray, optional
         Use this modes-to-command matrix instead of loading ``cfg.dm.m2c``.
     hotpath : str
-        One of :data:`HOTPATHS` (module docstring); "trimmed" by default.
+        One of :data:`HOTPATHS` (module docstring); "reference" by default.
 
     The loop API (what other threads may ask and read) is :class:`~rtc.daemon.loop_api.LoopApi`.
 
@@ -91,7 +93,7 @@ class RtcLoop(LoopApi):
     """
 
     def __init__(self, cfg: LoopConfig, engine=None, m2c: np.ndarray | None = None,
-                 hotpath: str = "trimmed") -> None:
+                 hotpath: str = "reference") -> None:
         if hotpath not in HOTPATHS:
             raise DaemonConfigError(f"hotpath: {hotpath!r} is not one of {', '.join(HOTPATHS)}")
         self.hotpath = hotpath

@@ -17,7 +17,9 @@ statistic is the mean over modes of ``window / baseline``, about 1 in a working 
 relative power (tip and tilt dominate a turbulent command: the per-mode ratio keeps their excursions from
 looking like growth, and high-order modes, whose command a lost loop inflates most, count as much). The loop
 opens when the statistic stays at or above ``divergence_growth ** 2`` (modes grown by ``divergence_growth`` in
-rms) for ``divergence_windows`` windows in a row with the command's rms at least ``divergence_min_nm``; windows
+rms) for ``divergence_windows`` windows in a row with the command's rms at least ``divergence_min_nm`` and at
+least ``divergence_growth`` times the baseline's (a loop closed on developed turbulence converges its weak high
+orders late: their per-mode ratio rose to x2.0 in a working modulated loop whose total stayed at 0.9 um); windows
 above the threshold do not enter the baseline, and seeing that changes over many windows moves it instead.
 
 Defaults (50 frames, 3 windows, x1.6, 100 nm), from the small bench (``rtc demo``, lockstep 2 kHz, gain 0.5,
@@ -149,7 +151,11 @@ class SafetyMonitor:
         if not np.isfinite(ratio):
             self._div_streak = 0
             return "divergence: the modal command is no longer finite" if self.enabled else None
-        if ratio >= cfg.divergence_growth ** 2 and rms >= cfg.divergence_min_nm:
+        base_rms = float(np.sqrt(np.sum(self._div_base)))
+        # both the modes and the whole command must have grown: a loop closed on developed turbulence converges
+        # its weak high orders late (their per-mode ratio rises) while the command's total stays put
+        if (ratio >= cfg.divergence_growth ** 2 and rms >= cfg.divergence_min_nm
+                and rms >= cfg.divergence_growth * base_rms):
             self._div_streak += 1
             if self.enabled and self._div_streak >= cfg.divergence_windows:
                 base = float(np.sqrt(np.sum(self._div_base)))

@@ -111,12 +111,14 @@ def test_shipped_config_closes_the_loop_on_the_simulator(config, shm, tmp_path, 
         dm = procs.array(f"{cfg.dm.prefix}{cfg.dm.loop_channel:02d}")
         assert status["errors"] == 0 and not procs.dead(), f"{status} {procs.dead()}\n{procs.logs()}"
         result = f"residual {open_nm:.0f} nm open, {closed_nm:.0f} nm closed; {status}"
-        if corrects or status["loop"]:
+        if corrects:
             assert status["loop"] is True and status["trips"] == 0, f"{result}\n{procs.logs()}"
-            assert closed_nm < (0.5 if corrects else 1.2) * open_nm, result
+            assert closed_nm < 0.5 * open_nm, f"{result}\n{procs.logs()}"
             assert dm is not None and float(np.std(dm)) > 0.01, "the loop channel did not move"
-        else:  # the unmodulated linear baseline may run away: then an interlock must have opened the loop
-            assert status["trips"] >= 1 and status["last_trip"] and "error" not in status["last_trip"], result
+        else:  # the unmodulated linear baseline: no worse than open loop, or an interlock opened it (at any time)
+            after = procs.request({"cmd": "status"})
+            tripped = after["trips"] >= 1 and after["last_trip"] and "error" not in after["last_trip"]
+            assert tripped or closed_nm < 1.2 * open_nm, f"{result}; after: {after}"
         codes = procs.stop_all()
         assert codes == {"daemon": 0, "sim": 0}, f"{codes}\n{procs.logs()}"
     finally:
