@@ -255,12 +255,14 @@ def _shm(workdir: Path, tag: str) -> Path:
 
 def run_case(rate_hz: float, engine_name: str, frames: int, warmup: int, loop_cpu: int | None,
              writer_cpu: int | None, fifo: int, workdir: Path, spin_us: float = 0.0, telemetry_hz: float = 5.0,
-             writer_spin_us: float = 250.0, writer_fifo: int | None = None, model: str | None = None) -> dict:
-    """Run one case (shipped config ``SHIPPED[engine_name]``) and return its result row (µs)."""
+             writer_spin_us: float = 250.0, writer_fifo: int | None = None, model: str | None = None,
+             tag: str | None = None, label: str = "") -> dict:
+    """Run one case (shipped config ``SHIPPED[engine_name]``) and return its result row (µs); the row also keeps
+    the per-frame ``_total_us``, ``_modal_us`` (camera post -> modes out of the engine) and ``_dm_us``."""
     from rtc.daemon.rtsettings import apply_realtime, gc_on
     from rtc.daemon.server import ControlServer
 
-    tag = f"{engine_name}_{int(rate_hz)}"
+    tag = tag or f"{engine_name}_{int(rate_hz)}"
     shm = _shm(workdir, tag)
     os.environ["MILK_SHM_DIR"] = str(shm)
     over = bench_overrides(workdir, tag, frames, spin_us, telemetry_hz, loop_cpu, fifo, model)
@@ -280,7 +282,7 @@ def run_case(rate_hz: float, engine_name: str, frames: int, warmup: int, loop_cp
     server = ControlServer(loop, cfg.control.endpoint, cfg.control.telemetry_endpoint)
     server.start()
     apply_realtime(cfg.realtime)
-    acc = _Accounting(loop, warmup, frames, total, f"{engine_name} @ {rate_hz:g} Hz")
+    acc = _Accounting(loop, warmup, frames, total, f"{label}{engine_name} @ {rate_hz:g} Hz")
 
     def boundary() -> None:
         if loop.timer.timeouts and not writer.is_alive():
@@ -301,7 +303,11 @@ def run_case(rate_hz: float, engine_name: str, frames: int, warmup: int, loop_cp
         acc.finish()
         loop.shutdown()
     case = f"{engine_name}@{rate_hz:g}Hz" + (f"+spin{spin_us:g}" if spin_us else "")
-    return acc.row(case, rate_hz, engine_name, cfg, over, late)
+    row = acc.row(case, rate_hz, engine_name, cfg, over, late)
+    tm = loop.timer
+    row["_modal_us"] = (tm.window("wake") + tm.window("preprocess") + tm.window("inference")) / 1e3
+    row["_dm_us"] = tm.window("total") / 1e3
+    return row
 
 
 def _histogram(rows: list[dict], path: Path) -> None:

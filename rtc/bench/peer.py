@@ -19,9 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing as mp
 import os
-import queue
 import sys
 import tempfile
 from pathlib import Path
@@ -96,54 +94,12 @@ def run_ours_case(rate_hz: float, engine_name: str, frames: int, warmup: int, lo
     (camera post -> DM post) per measured frame.
     """
     from rtc.bench import loop as bl
-    from rtc.daemon.rtsettings import apply_realtime, gc_on
-    from rtc.daemon.server import ControlServer
 
-    tag = f"{engine_name}_{int(rate_hz)}_{len(os.listdir(work))}"
-    shm = bl._shm(work, tag)
-    os.environ["MILK_SHM_DIR"] = str(shm)
-    over = bl.bench_overrides(work, tag, frames, spin_us, telemetry_hz, loop_cpu, fifo,
-                              model if engine_name == "cnn" else None)
-    cfg, loop = bl._load(engine_name, over)
-    ctx = mp.get_context("spawn")
-    ready, start, result = ctx.Event(), ctx.Event(), ctx.Queue()
-    total = frames + warmup
-    wfifo = _camera_fifo(fifo, writer_fifo, loop_cpu, writer_cpu)
-    writer = ctx.Process(target=bl._camera_writer, args=(str(shm), "bcam", bl._frames_for(loop), rate_hz, total,
-                                                         writer_cpu, wfifo, ready, start, result, writer_spin_us),
-                         daemon=True)
-    writer.start()
-    if not ready.wait(60):
-        writer.kill()
-        raise RuntimeError("camera writer did not start")
-    loop.open_streams()
-    server = ControlServer(loop, cfg.control.endpoint, cfg.control.telemetry_endpoint)
-    server.start()
-    apply_realtime(cfg.realtime)
-    acc = bl._Accounting(loop, warmup, frames, total, f"rtc {engine_name} @ {rate_hz:g} Hz")
-
-    def boundary() -> None:
-        if loop.timer.timeouts and not writer.is_alive():
-            acc.writer_done = True
-        acc()
-
-    start.set()
-    try:
-        loop.run(on_boundary=boundary)
-    finally:
-        gc_on()
-        server.stop()
-        try:
-            late = result.get(timeout=10)["late_posts"]
-        except queue.Empty:
-            late = -1
-        writer.join(10)
-        acc.finish()
-        loop.shutdown()
-    row = acc.row(f"{engine_name}@{rate_hz:g}Hz", rate_hz, engine_name, cfg, over, late)
-    t = loop.timer
-    row["modal_us"] = (t.window("wake") + t.window("preprocess") + t.window("inference")) / 1e3
-    row["dm_us"] = t.window("total") / 1e3
+    row = bl.run_case(rate_hz, engine_name, frames, warmup, loop_cpu, writer_cpu, fifo, work, spin_us,
+                      telemetry_hz, writer_spin_us, writer_fifo, model if engine_name == "cnn" else None,
+                      tag=f"{engine_name}_{int(rate_hz)}_{len(os.listdir(work))}", label="rtc ")
+    row["case"] = f"{engine_name}@{rate_hz:g}Hz"
+    row["modal_us"], row["dm_us"] = row.pop("_modal_us"), row.pop("_dm_us")
     return row
 
 
