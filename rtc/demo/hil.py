@@ -31,10 +31,11 @@ RECORDED_STREAMS = ("aol0_modeval", "dm00disp01", "aol0_timing", "camwfs")
 CHECKED_STREAMS = ("aol0_modeval", "dm00disp01")
 
 
-def recorder_command(out: Path, events_endpoint: str) -> list[str]:
-    """The ``rtc record`` command line for a demo session."""
+def recorder_command(out: Path, events_endpoint: str, control_endpoint: str = "") -> list[str]:
+    """The ``rtc record`` command line for a demo session (with the daemon's state snapshot when given)."""
     return [sys.executable, "-m", "rtc.cli", "record", *RECORDED_STREAMS, "--out", str(out), "--open-timeout",
-            "120", "--events", events_endpoint, "--quiet"]
+            "300", "--events", events_endpoint, "--quiet",
+            *(["--control", control_endpoint] if control_endpoint else [])]
 
 
 def _wait_reader(name: str, daemon: subprocess.Popen, timeout: float) -> None:
@@ -72,7 +73,8 @@ def _check_one(session: Path, loop_toml: Path, stream: str, report: Path, log_di
             _wait_reader("camwfs", daemon, 120)
             replay = subprocess.run(
                 [sys.executable, "-m", "rtc.cli", "replay", str(session), "--stream", "camwfs", "--check", stream,
-                 "--report", str(report)], env=env, capture_output=True, text=True, timeout=600)
+                 "--report", str(report), "--control", f"ipc://{shm}/ctl.sock"], env=env, capture_output=True,
+                text=True, timeout=600)
         finally:
             stop_process(daemon)
             shutil.rmtree(shm, ignore_errors=True)
@@ -84,8 +86,19 @@ def _check_one(session: Path, loop_toml: Path, stream: str, report: Path, log_di
     if not report.exists():
         raise RuntimeError(f"rtc replay --check {stream} wrote no report (exit {replay.returncode}): "
                            f"{replay.stderr.strip()[-400:]}")
-    return {"stream": stream, "returncode": replay.returncode, "text": replay.stdout.strip(),
-            "report": json.loads(report.read_text())}
+    rep = json.loads(report.read_text())
+    return {"stream": stream, "returncode": replay.returncode, "text": replay.stdout.strip(), "report": rep,
+            "counts": _counts(Session(session), stream, rep)}
+
+
+def _counts(session, stream: str, rep: dict) -> str:
+    """How many outputs were compared, out of how many recorded, and what the recorder lost on the way."""
+    out, cam = session.entry(stream), session.entry("camwfs")
+    return (f"compared {rep.get('compared')} outputs of {out.frames_written} recorded {stream} frames "
+            f"(recorder dropped {out.drops}) from {cam.frames_written} recorded camera frames (recorder dropped "
+            f"{cam.drops}); missing {rep.get('missing')}, unmatched {rep.get('unmatched')}"
+            + (f"; the replay lacks the {cam.drops} camera frame(s) the recorder dropped, so an output that "
+               f"integrates every frame (the DM loop channel) cannot match after the first gap" if cam.drops else ""))
 
 
 def hil_check(session: Path, loop_toml: Path, out: Path) -> list[dict]:
