@@ -275,7 +275,9 @@ def _dynamic_range(args: argparse.Namespace) -> int:
         cases = []
         if not args.no_cnn:
             model = Path(args.model) if args.model else MODELS_DIR / f"{sim_name}_cnn_fp32.onnx"
-            cases.append(EvalCase("unmod+cnn", load_engine(model, provider="cpu", spin=False), False, str(model)))
+            prec = "fp32" if model.suffix == ".onnx" else "auto"  # the fp32 file itself, not the int8 sibling
+            cases.append(EvalCase("unmod+cnn", load_engine(model, provider="cpu", precision=prec, spin=False), False,
+                                  str(model)))
         eng, src = _linear_case(args.linear_unmod, f"{sim_name}_linear_unmod.npz", bench, args.sim, False, args.quiet)
         cases.append(EvalCase("unmod+linear", eng, False, src))
         eng, src = _linear_case(args.linear_mod, f"{sim_name}_linear_mod.npz", bench, args.sim, True, args.quiet)

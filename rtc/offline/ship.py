@@ -47,7 +47,8 @@ def ship(summary: dict, dest: str | Path, name: str, command: str, *, ran_as: st
         shutil.copyfile(src, dest / target)
     sim = summary["config"]["sim"]["name"]
     bench = sim_bench(sim, None, summary["config"]["sim"]["seed"])
-    cases = [EvalCase("unmod+cnn", load_engine(dest / f"{name}_cnn_fp32.onnx", provider="cpu", spin=False), False,
+    cases = [EvalCase("unmod+cnn", load_engine(dest / f"{name}_cnn_fp32.onnx", provider="cpu", precision="fp32",
+                                               spin=False), False,
                       f"{name}_cnn_fp32.onnx"),
              EvalCase("unmod+linear", load_engine(dest / f"{name}_linear_unmod.npz"), False,
                       f"{name}_linear_unmod.npz")]

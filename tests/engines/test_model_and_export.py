@@ -93,7 +93,7 @@ def exported(tmp_path_factory):
 
 def test_ort_round_trip_equals_torch(exported):
     out, report, x, y = exported
-    eng = load_engine(out / "model_fp32.onnx", provider="cpu")
+    eng = load_engine(out / "model_fp32.onnx", provider="cpu", precision="fp32")  # not the int8 sibling
     got = np.stack([eng.run(xi) for xi in x])
     np.testing.assert_allclose(got, y, rtol=1e-4, atol=1e-4 * np.abs(y).max())
     assert report["errors"]["ort_fp32_vs_torch"] < 1e-5
@@ -129,7 +129,7 @@ def test_onnx_engine_conformance(exported):
 
 
 def test_wrong_input_shape_is_a_clear_error(exported):
-    eng = load_engine(exported[0] / "model_fp32.onnx", provider="cpu")
+    eng = load_engine(exported[0] / "model_fp32.onnx", provider="cpu", precision="fp32")
     with pytest.raises(InputShapeError, match=r"\(4, 8, 8\)"):
         eng.run(np.zeros((4, 9, 9), np.float32))
 

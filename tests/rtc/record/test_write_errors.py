@@ -80,8 +80,9 @@ def test_full_disk_ends_the_session_with_a_valid_manifest_and_a_summary(shm, uid
     s = Stream.create(f"{uid}full", SHAPE, np.float32)
     out = small_disk / "sess"
     rec = Recorder(RecorderConfig(streams=(s.name,), out=str(out), queue=8)).start()
-    seen = _feed_until_stopped(rec, s)
+    _feed_until_stopped(rec, s)
     m = rec.stop()  # no traceback: the write error is data
+    seen = rec.recorders[0].seen  # after the stop: a frame written as the session ended may be seen late
     assert not m.complete and "write error" in m.stop_reason
     _assert_clean_session_dir(out)
     e = _check_lost_accounting(out, seen, s.name)
@@ -142,8 +143,9 @@ def test_injected_enospc_keeps_whole_records_and_counts_the_rest(shm, uid, tmp_p
     sr = rec.recorders[0]
     itemsize = sr.rec_dtype.itemsize
     sr._chunk._f = _FillingFile(sr._chunk._f, budget=5 * itemsize + itemsize // 2)  # 5.5 records fit
-    seen = _feed_until_stopped(rec, s)
+    _feed_until_stopped(rec, s)
     m = rec.stop()
+    seen = sr.seen  # after the stop (see above)
     e = m.streams[s.name]
     assert e.frames_written == 5  # the half record was cut off again
     assert e.frames_written + e.drops + e.frames_not_written == seen
