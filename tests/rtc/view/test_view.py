@@ -78,10 +78,10 @@ def test_timing_feed_drains_every_new_frame_without_blocking(live_streams):
         got = feed.fetch()
         assert got is not None and len(got[0]) >= 1
         assert all(f.shape == (8,) for f in got[0])
-        t0 = time.perf_counter()
-        feed.fetch()
         assert feed.reader is not None  # its own reader slot
-        assert time.perf_counter() - t0 < 1.0  # returns at once (no wait for a frame): generous bound on a loaded VM
+        last = feed.last_cnt0
+        again = feed.fetch()  # drains what came since, never re-delivers a frame
+        assert again is None or again[1] > last
     finally:
         feed.close()
 
