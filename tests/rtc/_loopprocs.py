@@ -67,16 +67,12 @@ class LoopProcs:
 
     def stop(self, role: str, timeout: float = 30.0) -> int:
         """SIGTERM a process and return its exit code (SIGKILL and -9 after ``timeout``)."""
+        from rtc.demo.procs import stop_process
+
         p = self.procs.pop(role)
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-            try:
-                p.wait(timeout)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
-        self.history.append((role, p.pid, p.returncode))
-        return p.returncode
+        code = stop_process(p, timeout)
+        self.history.append((role, p.pid, code))
+        return code
 
     def stop_all(self) -> dict[str, int]:
         """Stop every running process (recorder first, daemon, sim); their exit codes."""
