@@ -69,7 +69,7 @@ def load_engine(path: str | Path, provider: str = "auto", precision: str = "auto
         "auto" (TensorRT -> CUDA -> CPU), "tensorrt", "cuda", "cpu" or a full ORT provider name.
     precision : str
         "auto", "fp32", "fp16" or "int8". "auto" on the CPU with an ``X_fp32.onnx`` that has an ``X_int8.onnx``
-        sibling (FP32 with an int8 linear path) picks the faster of the two if the sibling is accurate within its
+        sibling (FP32 with int8 dense layers) picks the faster of the two if the sibling is accurate within its
         stored bound on this CPU (:mod:`engines.variants`).
     **options
         Passed to the engine (``threads``, ``warmup``, ``spin`` for OnnxEngine).

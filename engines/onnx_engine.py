@@ -228,7 +228,8 @@ class OnnxEngine:
         if not kinds:
             return stored
         if "int8" in kinds and int8_ops <= _WEIGHT_ONLY_OPS:
-            return f"fp32 + int8 weights on {kinds['int8']} MatMul (linear path, MatMulNBits), rest fp32"
+            return (f"fp32 convolutions + {kinds['int8']} MatMulNBits (int8 weights, dense layers; activations "
+                    f"quantised per block where the CPU has int8 kernels)")
         if "int8" in kinds:
             return f"int8 ({kinds['int8']} quantized ops, rest fp32)"
         if set(kinds) == {"fp32"}:

@@ -1,10 +1,11 @@
-"""Choose, on the running CPU, between a CNN's FP32 file and its "FP32 with int8 linear path" sibling.
+"""Choose, on the running CPU, between a CNN's FP32 file and its "FP32 with int8 dense layers" sibling.
 
 Where it sits: inside :func:`engines.load_engine` for ``precision="auto"`` on the CPU provider. The int8 sibling
 (``X_int8.onnx`` next to ``X_fp32.onnx``, written by ``rtc export`` / ``rtc train``) is taken only when both hold:
 
 - **accurate here**: on the FP32 file's stored reference inputs, its outputs differ from the FP32 file's stored
-  outputs by at most the bound stored in the sibling's metadata (``accuracy_bound_rel``, relative L2 per frame):
+  outputs by at most the bound stored in the sibling's metadata (``accuracy_bound_rel``, relative L2 per frame,
+  :func:`relative_errors`):
   int8 kernels differ between CPUs (AVX2, VNNI, AMX), so the bound is checked on the machine that runs it;
 - **faster here**: its median single-frame time, measured interleaved with the FP32 file's, is below
   :data:`SPEED_MARGIN` times the FP32 median.
@@ -21,7 +22,8 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["SPEED_MARGIN", "TIMING_CALLS", "int8_sibling", "choose", "select_cpu_variant"]
+__all__ = ["SPEED_MARGIN", "TIMING_CALLS", "NORM_FLOOR_NM", "int8_sibling", "choose", "relative_errors",
+           "select_cpu_variant"]
 
 log = logging.getLogger(__name__)
 
@@ -39,20 +41,30 @@ def int8_sibling(path: Path) -> Path | None:
     return sib if sib.is_file() else None
 
 
-def _rel_error(y: np.ndarray, ref: np.ndarray) -> float:
+NORM_FLOOR_NM = 1.0
+"""Relative errors divide by the reference output's norm or this (nm), the larger: a flat frame's output is ~0
+(1e-5 nm), where any rounding would read as a 100 % error."""
+
+
+def relative_errors(y: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """Per frame ``|y - ref| / max(|ref|, NORM_FLOOR_NM)`` (norms over the modes)."""
     y = np.asarray(y, np.float64).reshape(len(y), -1)
     ref = np.asarray(ref, np.float64).reshape(len(ref), -1)
-    return float(np.max(np.linalg.norm(y - ref, axis=1) / np.maximum(np.linalg.norm(ref, axis=1), 1e-12)))
+    return np.linalg.norm(y - ref, axis=1) / np.maximum(np.linalg.norm(ref, axis=1), NORM_FLOOR_NM)
+
+
+def _rel_error(y: np.ndarray, ref: np.ndarray) -> float:
+    return float(np.max(relative_errors(y, ref)))
 
 
 def choose(t_fp32_us: float, t_variant_us: float, error: float, bound: float) -> tuple[bool, str]:
     """(use the variant?, why): accurate within ``bound`` AND faster by :data:`SPEED_MARGIN`."""
     if not np.isfinite(error) or error > bound:
-        return False, f"int8 linear path off: error {error:.2e} vs fp32 above its bound {bound:.2e} on this CPU"
+        return False, f"int8 variant off: error {error:.2e} vs fp32 above its bound {bound:.2e} on this CPU"
     if t_variant_us > SPEED_MARGIN * t_fp32_us:
-        return False, (f"int8 linear path off: {t_variant_us:.0f} us vs fp32 {t_fp32_us:.0f} us on this CPU "
+        return False, (f"int8 variant off: {t_variant_us:.0f} us vs fp32 {t_fp32_us:.0f} us on this CPU "
                        f"(needs < {SPEED_MARGIN:g}x)")
-    return True, (f"int8 linear path on: {t_variant_us:.0f} us vs fp32 {t_fp32_us:.0f} us on this CPU, error "
+    return True, (f"int8 variant on: {t_variant_us:.0f} us vs fp32 {t_fp32_us:.0f} us on this CPU, error "
                   f"{error:.2e} <= bound {bound:.2e}")
 
 
@@ -74,7 +86,7 @@ def select_cpu_variant(fp32: Any, sibling: Path, make: Any) -> Any:
     try:
         variant = make(sibling)
     except Exception as exc:  # noqa: BLE001 - a broken sibling must never stop the fp32 engine from loading
-        info["reason"] = f"int8 linear path off: {sibling.name} does not load ({exc})"
+        info["reason"] = f"int8 variant off: {sibling.name} does not load ({exc})"
         log.warning("%s", info["reason"])
         fp32.selection = info
         return fp32

@@ -9,6 +9,9 @@ plain versions, for reading:
   times dearer than a struct pack into the mapping). Here: atime and writetime (adjacent timespecs) in one
   ``struct.pack_into``, ``streamproctrace[0]`` in another, ``cnt0`` and ``write`` through flat memoryviews, and
   the conversion of a caller's ``atime``/``trigger`` object kept for the last object seen.
+- :func:`write_cb` (``Stream._write_cb``, the circular-buffer slot of a write): the slot's ``cnt0`` cleared,
+  the pixels copied, then its cnt1 and times in one ``struct.pack_into`` and its ``cnt0`` last, through flat
+  memoryviews instead of a ctypes slot object and its nested timespec fields.
 - :func:`post` (``Stream.post``): for each semaphore ``sem_getvalue`` (a ctypes call with an out-parameter)
   then ``sem_post``. Here: the value is read from the mapping (the low 32 bits of glibc's 64-bit ``sem_t``
   word are exactly what ``sem_getvalue`` returns on x86-64), and ``sem_post`` is called without releasing
@@ -29,7 +32,7 @@ from typing import TYPE_CHECKING
 from . import _sem
 from ._env import CLOCK_ISIO
 from ._frame import Frame
-from ._layout import B_WRITE, Q_ATIME, Q_CNT0, SEMAPHORE_MAXVAL
+from ._layout import B_WRITE, CBQ_WORDS, I_CBINDEX, Q_ATIME, Q_CBCYCLE, Q_CNT0, Q_CNT1, SEMAPHORE_MAXVAL
 from .errors import StreamClosedError
 
 if TYPE_CHECKING:
@@ -41,6 +44,7 @@ Trigger = tuple[int, int, int, int]  # (trigger_inode, trigger_cnt0, sem_index, 
 
 _M64, _M32, _NS = (1 << 64) - 1, (1 << 32) - 1, 1_000_000_000
 TIMES = struct.Struct("<QQQQ")  # atime, writetime; tv_sec masked to 64 bits, as a ctypes c_int64 store does
+CB_TAIL = struct.Struct("<QQQQQ")  # a circular-buffer slot header after its cnt0: cnt1, atime, writetime
 TRACE = struct.Struct("<iIQQQQQIiQ")  # STREAM_PROC_TRACE: mode, pid, inode, 2 timespecs, semindex, status, cnt0
 assert TRACE.size == 64 and TIMES.size == 32
 _ATIME_OFF = 8 * Q_ATIME
@@ -60,18 +64,18 @@ def finish_write(s: Stream, atime: int | None, cnt1: int | None, trigger: Trigge
     post. The caller has set ``write = 1`` and stored the pixels; returns the new ``cnt0``."""
     global _atime_memo, _trigger_memo
     t = _clock_ns(CLOCK_ISIO)
-    if s._cb is not None:
-        s._write_cb(t, atime, cnt1)
     mm = s._mm
     sec, nsec = divmod(t, _NS)
     if atime is None:
-        TIMES.pack_into(mm, _ATIME_OFF, sec & _M64, nsec, sec & _M64, nsec)
+        a = (sec, nsec)
     else:
         key, a = _atime_memo
         if key is not atime:
             a = divmod(int(atime), _NS)
             _atime_memo = (atime, a)
-        TIMES.pack_into(mm, _ATIME_OFF, a[0] & _M64, a[1], sec & _M64, nsec)
+    if s._cb is not None:
+        write_cb(s, a, sec, nsec, cnt1)
+    TIMES.pack_into(mm, _ATIME_OFF, a[0] & _M64, a[1], sec & _M64, nsec)
     if cnt1 is not None:
         s._md.cnt1 = cnt1
     if trigger is not None:
@@ -91,6 +95,24 @@ def finish_write(s: Stream, atime: int | None, cnt1: int | None, trigger: Trigge
     else:
         post_unchecked(s)  # the caller checked the file's size and took the stream over
     return cnt0
+
+
+def write_cb(s: Stream, a: tuple[int, int], sec: int, nsec: int, cnt1: int | None) -> None:
+    """The circular-buffer slot of a write (``Stream._write_cb``'s bytes): the next slot's ``cnt0`` is cleared
+    before its pixels are overwritten and set after them, so a reader that sees the same ``cnt0`` before and
+    after its copy got an untouched slot. ``a``: atime (sec, nsec), ``sec``/``nsec``: the write time."""
+    mi, q, cbq = s._mdi, s._mdq, s._cbq
+    slot = mi[I_CBINDEX] + 1
+    if slot >= s.layout.cbsize:
+        slot = 0
+        q[Q_CBCYCLE] += 1
+    w = slot * CBQ_WORDS
+    cbq[w] = 0
+    s._cb[slot] = s.array
+    CB_TAIL.pack_into(cbq, 8 * w + 8, q[Q_CNT1] if cnt1 is None else cnt1 & _M64, a[0] & _M64, a[1],
+                      sec & _M64, nsec)
+    cbq[w] = q[Q_CNT0] + 1
+    mi[I_CBINDEX] = slot
 
 
 def post(s: Stream) -> None:

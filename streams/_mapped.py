@@ -33,8 +33,8 @@ import numpy as np
 
 from . import _keywords
 from ._env import pid_alive, stream_path
-from ._layout import (B_WRITE, DATATYPES, METADATA_SIZE, NB_PROCTRACE, PROCTRACE_SIZE, Q_CNT0, Q_CNT1,
-                      SEM_T_SIZE, SEM_WORDS, CBFrameMD, Keyword, Layout, Metadata, NotReadyError, ProcTrace,
+from ._layout import (B_WRITE, CBFRAMEMD_SIZE, DATATYPES, METADATA_SIZE, NB_PROCTRACE, PROCTRACE_SIZE, Q_CNT0,
+                      Q_CNT1, SEM_T_SIZE, SEM_WORDS, CBFrameMD, Keyword, Layout, Metadata, NotReadyError, ProcTrace,
                       validate)
 from .errors import (StreamBrokenError, StreamClosedError, StreamError, StreamNotFoundError, StreamResizedError)
 
@@ -77,6 +77,7 @@ class MappedStream:
         self.array: np.ndarray = np.frombuffer(mm, self.dtype, lay.nelement, lay.data).reshape(self.shape)
         # flat views of the metadata for the hot paths (indices from _layout): uint64 words and bytes
         self._mdq = memoryview(mm)[:METADATA_SIZE].cast("Q")
+        self._mdi = memoryview(mm)[:METADATA_SIZE].cast("I")
         self._mdb = memoryview(mm)[:METADATA_SIZE]
         self._trq = memoryview(mm)[lay.proctrace: lay.proctrace + PROCTRACE_SIZE].cast("Q")
         self._trace_off = lay.proctrace
@@ -86,6 +87,8 @@ class MappedStream:
         self._wpid_mv = memoryview(mm)[lay.sem_write_pid: lay.sem_write_pid + 4 * lay.nb_sem].cast("i")
         self._trace = (ProcTrace * NB_PROCTRACE).from_buffer(mm, lay.proctrace)
         self._cb_md = (CBFrameMD * lay.cbsize).from_buffer(mm, lay.cb_md) if lay.cbsize else None
+        cb_end = lay.cb_md + CBFRAMEMD_SIZE * lay.cbsize
+        self._cbq = memoryview(mm)[lay.cb_md: cb_end].cast("Q") if lay.cbsize else None
         self._cb = (np.frombuffer(mm, self.dtype, lay.nelement * lay.cbsize, lay.cb_data)
                     .reshape((lay.cbsize,) + self.shape) if lay.cbsize else None)
         self._base = ctypes.c_char.from_buffer(mm)
@@ -378,8 +381,10 @@ class MappedStream:
         for attr in ("_md", "_kw", "_trace", "_cb_md", "_base"):
             setattr(self, attr, None)
         self._read_pids = self._write_pids = self._cb = None  # type: ignore[assignment]
-        for view in (self._semvals, self._mdq, self._mdb, self._trq, self._wpid_mv):
-            view.release()
+        for view in (self._semvals, self._mdq, self._mdi, self._mdb, self._trq, self._wpid_mv, self._cbq):
+            if view is not None:
+                view.release()
+        self._cbq = None
         self._sem_addrs = []
         self._post_list = []
         self.array = np.empty((0,), self.dtype)

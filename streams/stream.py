@@ -230,6 +230,8 @@ class Stream(MappedStream):
     post = _fastpath.post
 
     def _write_cb(self, t: int, atime: int | None, cnt1: int | None) -> None:
+        """The circular-buffer slot of a write, through ctypes fields: the plain version of
+        :func:`streams._fastpath.write_cb` (what ``write`` runs), kept for reading and for its equality test."""
         md = self._md
         lay = self.layout
         slot = md.CBindex + 1

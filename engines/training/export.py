@@ -1,4 +1,4 @@
-"""Export a trained :class:`CnnReconstructor` to ONNX (FP32, FP16, optionally FP32 with an int8 linear path) with
+"""Export a trained :class:`CnnReconstructor` to ONNX (FP32, FP16, optionally FP32 with int8 dense layers) with
 metadata and validation.
 
 Where it sits: checkpoint (``trainer.py``) -> :func:`export_onnx` -> ``model_fp32.onnx`` / ``model_fp16.onnx``
@@ -236,7 +236,7 @@ def export_onnx(model: CnnReconstructor, metadata: ModelMetadata, out_dir: str |
     x_val : (N, 4, P, P) float32, optional
         Validation frames (preprocessed); default 16 seeded standard-normal frames.
     fp16, int8 : bool
-        Also write the FP16 file / the FP32 file with its linear path in 8 bits (``model_int8.onnx``, see
+        Also write the FP16 file / the FP32 file with its dense layers (linear path, head) in 8 bits (``model_int8.onnx``, see
         :mod:`engines.training.quantize`; its metadata stores the accuracy bound the loader checks).
     opset : int
         ONNX opset.
@@ -295,13 +295,13 @@ def export_onnx(model: CnnReconstructor, metadata: ModelMetadata, out_dir: str |
         ref = ReferenceOutputs(x_ref, _ort_run(Path(path), x_ref), reference_rtol(prec),
                                "onnxruntime CPUExecutionProvider")
         write_onnx_metadata(Path(path), base.with_precision(prec).with_reference(ref))
-    if int8:  # fp32 with the linear path's weights in 8 bits (MatMulNBits), its accuracy bound measured here
+    if int8:  # fp32 with the dense layers' weights in 8 bits (MatMulNBits), its accuracy bound measured here
         from engines.training.quantize import make_int8_sibling
 
         p8 = out_dir / "model_int8.onnx"
         got = make_int8_sibling(p32, p8, x_val)
         if got is not None:
-            errors.update({k: v for k, v in got.items() if k != "accuracy_bound_rel"})
+            errors.update({k: v for k, v in got.items() if k not in ("accuracy_bound_rel", "int8_layout")})
             files["int8"] = str(p8)
     report = {"files": files, "errors": errors, "input_shape": list(shape), "n_modes": model.n_modes,
               "n_validation_frames": len(x_val)}

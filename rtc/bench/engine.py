@@ -5,7 +5,8 @@ Where it sits: a developer tool beside the engines. For each size (``small`` 4x2
 architecture, low-rank linear path at MagAO-X size; needs torch + onnx, the ``train`` extra), exports them like
 ``rtc export``, loads them through :func:`engines.load_engine` and times single-frame ``run(x, out)`` calls. In the
 same run: the dense MVM of the full 4P^2 input (numpy float32 and an ORT MatMul) and the LinearEngine.
-``--model PATH`` adds a real model file / export directory. Output: a table (machine, versions, settings) and,
+``--model PATH[@PRECISION]`` adds real model files / export directories, timed together in interleaved blocks on
+one of their own stored reference frames (compare them with each other, not with the sequential rows). Output: a table (machine, versions, settings) and,
 with ``--json PATH``, one object per case: case, size, provider, precision_executed, median_us, p99_us, max_us.
 """
 
@@ -51,6 +52,29 @@ def time_engine(fn, x: np.ndarray, out: np.ndarray, iters: int) -> dict:
         fn(x, out)
         ns[i] = clock() - t0
     return _stats(ns)
+
+
+def time_interleaved(calls: list, iters: int, block: int = 100) -> list[dict]:
+    """:func:`time_engine` for several ``(fn, x, out)`` at once, in alternating blocks of ``block`` calls (the
+    order rotating per block), so that the load of a shared machine falls on every case alike."""
+    for fn, x, out in calls:
+        for _ in range(max(10, iters // 10)):
+            fn(x, out)
+    ns = [np.empty(iters, np.int64) for _ in calls]
+    clock = time.perf_counter_ns
+    done, turn = 0, 0
+    while done < iters:
+        n = min(block, iters - done)
+        for j in range(len(calls)):
+            k = (j + turn) % len(calls)
+            fn, x, out = calls[k]
+            for i in range(done, done + n):
+                t0 = clock()
+                fn(x, out)
+                ns[k][i] = clock() - t0
+        done += n
+        turn += 1
+    return [_stats(v) for v in ns]
 
 
 def _build_cnn(size: str, out_dir: Path, seed: int) -> dict:
@@ -125,8 +149,11 @@ def _dense_ort(shape, n_modes: int, path: Path, rng) -> Path:
 def _build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="rtc bench engine", description=__doc__.split("\n\n")[0])
     p.add_argument("--json", type=Path, help="write the results as a JSON list of cases")
-    p.add_argument("--model", type=Path, action="append", default=[], help="also time this model file / export dir")
-    p.add_argument("--sizes", default="small,magaox", help="comma list of: " + ", ".join(SIZES))
+    p.add_argument("--model", action="append", default=[], metavar="PATH[@PRECISION]",
+                   help="also time this model file / export dir (repeatable); @fp32, @fp16 or @int8 loads it at that "
+                        "precision, else 'auto' (on the CPU: the loader's pick of X_fp32.onnx / X_int8.onnx)")
+    p.add_argument("--sizes", default="small,magaox",
+                   help="comma list of: " + ", ".join(SIZES) + " ('': only the --model files)")
     p.add_argument("--iters", type=int, default=1000, help="timed calls per case (default 1000)")
     p.add_argument("--threads", type=int, default=None, help="ORT intra-op threads (default min(2, CPUs))")
     p.add_argument("--no-spin", action="store_true", help="disable ORT thread spinning")
@@ -162,7 +189,7 @@ def main(argv: list[str] | None = None) -> int:
     results: list[dict] = []
     machine = describe("onnxruntime", "torch")
     header = header_lines(machine) + [f"settings: iters {args.iters}, ORT threads {args.threads or min(2, os.cpu_count() or 1)}, "
-                           f"spin {not args.no_spin}, sequential, graph opt ALL, numpy threads "
+                           f"spin {not args.no_spin}, built cases sequential, --model files interleaved (blocks of 100), graph opt ALL, numpy threads "
                            f"{os.environ.get('OPENBLAS_NUM_THREADS', 'default')}"]
 
     def record(case, size, provider, precision, stats, **extra):
@@ -219,19 +246,27 @@ def main(argv: list[str] | None = None) -> int:
                            error_vs_fp32=rep["errors"].get({"fp16": "fp16_weights_vs_fp32",
                                                             "int8": "int8_vs_fp32"}.get(prec, ""), 0.0),
                            config=cfg)
-        for path in args.model:
+        cases = []  # the --model files: timed together, interleaved, on one of their own real frames
+        for spec in args.model:
+            path, _, prec = spec.partition("@")
+            prec = prec or "auto"
             for prov in providers:
                 try:
-                    eng = load_engine(path, provider=prov, **opts)
+                    eng = load_engine(path, provider=prov, precision=prec, **opts)
                 except EngineError as exc:
-                    print(f"rtc bench engine: {path}: {exc}", file=sys.stderr)
+                    print(f"rtc bench engine: {path} ({prec}): {exc}", file=sys.stderr)
                     return 1
-                x = rng.standard_normal(eng.input_shape).astype(np.float32)
+                ref = eng.metadata.reference
+                x = (np.ascontiguousarray(ref.x[-1], np.float32) if ref is not None
+                     else rng.standard_normal(eng.input_shape).astype(np.float32))
                 chosen = getattr(eng, "selection", None)  # precision "auto": the loader's pick on this CPU
-                label = f"model:{Path(path).name}" + (f"->{Path(eng.path).name}" if chosen else "")
-                record(label, f"{eng.input_shape[1]}px", eng.provider, eng.precision_executed,
-                       time_engine(eng.run, x, np.empty(eng.n_modes, np.float32), args.iters),
-                       **({"selection": chosen} if chosen else {}))
+                label = f"model:{Path(path).name}" + (f"->{Path(eng.path).name}" if chosen else
+                                                      f"@{prec}" if prec != "auto" else "")
+                cases.append((label, eng, x, {"selection": chosen} if chosen else {}))
+        stats = time_interleaved([(e.run, x, np.empty(e.n_modes, np.float32)) for _, e, x, _ in cases], args.iters)
+        for (label, eng, _, extra), st in zip(cases, stats):
+            record(label, f"{eng.input_shape[1]}px", eng.provider, eng.precision_executed, st,
+                   model=str(eng.path), interleaved=len(cases) > 1, **extra)
     if args.json:
         args.json.write_text(json.dumps([r | {"machine": machine} for r in results], indent=1))
         print(f"wrote {len(results)} cases to {args.json}")

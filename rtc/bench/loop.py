@@ -63,6 +63,14 @@ def _build_parser() -> argparse.ArgumentParser:
                    help="the camera process sleeps until this long before each frame, then spins (default 250)")
     p.add_argument("--writer-fifo", type=int, default=None,
                    help="SCHED_FIFO priority of the camera process (default: --fifo's; only when on its own CPU)")
+    p.add_argument("--hotpaths", default="",
+                   help="frame implementations to compare, comma-separated: reference,trimmed,folded (default: the "
+                        "shipped configs' realtime.hotpath); e.g. reference,trimmed = previous path as the baseline")
+    p.add_argument("--wait-modes", default="",
+                   help="wait modes to compare, comma-separated: semaphore (spin 0), spin (--spin-us, or 100 µs "
+                        "when --spin-us is 0), poll (spin = the period: never block); default: --spin-us alone")
+    p.add_argument("--repeats", type=int, default=1,
+                   help="run the whole set of cases this many times, interleaved (A B A B), default 1")
     p.add_argument("--in-process", action="store_true",
                    help="also run each engine with the camera in the loop's thread (no wake-up: the CPU-cost floor)")
     p.add_argument("--telemetry-hz", type=float, default=5.0, help="telemetry PUB rate of the daemon (default 5)")
@@ -73,8 +81,9 @@ def _build_parser() -> argparse.ArgumentParser:
 
 
 def bench_overrides(workdir: Path, tag: str, frames: int, spin_us: float, telemetry_hz: float,
-                    loop_cpu: int | None, fifo: int, model: str | None = None) -> dict:
-    """What the benchmark changes in a shipped config: names, sockets, loop on at start, CPU and scheduler."""
+                    loop_cpu: int | None, fifo: int, model: str | None = None, hotpath: str = "") -> dict:
+    """What the benchmark changes in a shipped config: names, sockets, loop on at start, CPU and scheduler
+    (and the frame implementation, ``hotpath``, when one is asked for)."""
     over = {
         "name": "bench", "input": {"stream": "bcam", "spin_us": spin_us}, "dm": {"prefix": "bdm"},
         "controller": {"loop_on_at_start": True},
@@ -82,9 +91,34 @@ def bench_overrides(workdir: Path, tag: str, frames: int, spin_us: float, teleme
                     "telemetry_hz": telemetry_hz, "stats_ring": frames},
         "realtime": {"cpus": [] if loop_cpu is None else [loop_cpu], "sched_fifo_priority": fifo},
     }
+    if hotpath:
+        over["realtime"]["hotpath"] = hotpath
     if model:
         over["engine"] = {"path": str(Path(model).resolve())}
     return over
+
+
+WAIT_MODES = ("semaphore", "spin", "poll")
+DEFAULT_SPIN_US = 100.0
+"""The spin of the "spin" wait mode when --spin-us is 0."""
+
+
+def wait_mode_of(spin_us: float, rate_hz: float) -> str:
+    """The waiter's mode for ``input.spin_us`` at this cadence (rtc/daemon/waiter.py)."""
+    if spin_us <= 0:
+        return "semaphore"
+    if rate_hz > 0 and spin_us * 1e-6 * rate_hz >= 1.0:
+        return "poll"
+    return f"spin{spin_us:g}"
+
+
+def spin_for(mode: str, rate_hz: float, spin_us: float) -> float:
+    """``input.spin_us`` that gives wait mode ``mode`` (:data:`WAIT_MODES`) at this cadence."""
+    if mode == "semaphore":
+        return 0.0
+    if mode == "poll":
+        return 1e6 / rate_hz
+    return spin_us if spin_us > 0 else DEFAULT_SPIN_US
 
 
 def _camera_writer(shm_dir: str, name: str, frames: list, rate_hz: float, n_frames: int, cpu: int | None,
@@ -191,7 +225,8 @@ class _Accounting:
             "secondary_median_us": q(self.secondary[:k], 50), "secondary_p99_us": q(self.secondary[:k], 99),
             "stages": {name: v.as_dict() for name, v in st.stages.items()},
             "writer_late_posts": late, "provider": getattr(lp.engine, "provider", "?"),
-            "model": str(cfg.engine.path),
+            "model": str(cfg.engine.path), "hotpath": lp.hotpath,
+            "wait_mode": wait_mode_of(cfg.input.spin_us, rate_hz),
         }
         row["_total_us"] = tot / 1e3
         return row
@@ -211,7 +246,8 @@ def _frames_for(loop) -> list:
     return reference_frames(loop.pre.params.reference, 32, flux=2e4, seed=0)
 
 
-def run_in_process(engine_name: str, frames: int, warmup: int, workdir: Path, model: str | None = None) -> dict:
+def run_in_process(engine_name: str, frames: int, warmup: int, workdir: Path, model: str | None = None,
+                   hotpath: str = "") -> dict:
     """Camera and loop in one thread (write a frame, step): the daemon's CPU cost without any wake-up.
 
     The same loop, streams and stages as :func:`run_case`; ``wake`` is then only the reader's copy (and the
@@ -224,9 +260,9 @@ def run_in_process(engine_name: str, frames: int, warmup: int, workdir: Path, mo
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     except OSError:
         pass
-    tag = f"{engine_name}_inproc"
+    tag = f"{engine_name}_inproc_{hotpath or 'cfg'}"
     os.environ["MILK_SHM_DIR"] = str(_shm(workdir, tag))
-    over = bench_overrides(workdir, tag, frames, 0.0, 5.0, None, 0, model)
+    over = bench_overrides(workdir, tag, frames, 0.0, 5.0, None, 0, model, hotpath)
     cfg, loop = _load(engine_name, over)
     images = _frames_for(loop)
     cam = Stream.create("bcam", images[0].shape, np.float32)
@@ -240,7 +276,7 @@ def run_in_process(engine_name: str, frames: int, warmup: int, workdir: Path, mo
             loop.step()
             acc()
         acc.finish()
-        return acc.row(f"{engine_name}@in-process", 0.0, engine_name, cfg, over, 0)
+        return acc.row(f"{engine_name}@in-process/{loop.hotpath}", 0.0, engine_name, cfg, over, 0)
     finally:
         gc_on()
         loop.shutdown()
@@ -248,7 +284,11 @@ def run_in_process(engine_name: str, frames: int, warmup: int, workdir: Path, mo
 
 
 def _shm(workdir: Path, tag: str) -> Path:
-    shm = workdir / f"shm_{tag}"
+    """A fresh stream folder for one case (a repeated case gets its own: ``_2``, ``_3``, ...)."""
+    shm, n = workdir / f"shm_{tag}", 1
+    while shm.exists():
+        n += 1
+        shm = workdir / f"shm_{tag}_{n}"
     shm.mkdir()
     return shm
 
@@ -256,7 +296,7 @@ def _shm(workdir: Path, tag: str) -> Path:
 def run_case(rate_hz: float, engine_name: str, frames: int, warmup: int, loop_cpu: int | None,
              writer_cpu: int | None, fifo: int, workdir: Path, spin_us: float = 0.0, telemetry_hz: float = 5.0,
              writer_spin_us: float = 250.0, writer_fifo: int | None = None, model: str | None = None,
-             tag: str | None = None, label: str = "") -> dict:
+             tag: str | None = None, label: str = "", hotpath: str = "") -> dict:
     """Run one case (shipped config ``SHIPPED[engine_name]``) and return its result row (µs); the row also keeps
     the per-frame ``_total_us``, ``_modal_us`` (camera post -> modes out of the engine) and ``_dm_us``."""
     from rtc.daemon.rtsettings import apply_realtime, gc_on
@@ -265,7 +305,7 @@ def run_case(rate_hz: float, engine_name: str, frames: int, warmup: int, loop_cp
     tag = tag or f"{engine_name}_{int(rate_hz)}"
     shm = _shm(workdir, tag)
     os.environ["MILK_SHM_DIR"] = str(shm)
-    over = bench_overrides(workdir, tag, frames, spin_us, telemetry_hz, loop_cpu, fifo, model)
+    over = bench_overrides(workdir, tag, frames, spin_us, telemetry_hz, loop_cpu, fifo, model, hotpath)
     cfg, loop = _load(engine_name, over)
     ctx = mp.get_context("spawn")
     ready, start, result = ctx.Event(), ctx.Event(), ctx.Queue()
@@ -302,7 +342,7 @@ def run_case(rate_hz: float, engine_name: str, frames: int, warmup: int, loop_cp
         writer.join(10)
         acc.finish()
         loop.shutdown()
-    case = f"{engine_name}@{rate_hz:g}Hz" + (f"+spin{spin_us:g}" if spin_us else "")
+    case = f"{engine_name}@{rate_hz:g}Hz/{wait_mode_of(spin_us, rate_hz)}" + (f"/{hotpath}" if hotpath else "")
     row = acc.row(case, rate_hz, engine_name, cfg, over, late)
     tm = loop.timer
     row["_modal_us"] = (tm.window("wake") + tm.window("preprocess") + tm.window("inference")) / 1e3
@@ -316,10 +356,14 @@ def _histogram(rows: list[dict], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(rows), figsize=(4.5 * len(rows), 3.5), squeeze=False, sharex=True)
+    ncols = min(4, len(rows))
+    nrows = -(-len(rows) // ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(4.5 * ncols, 3.5 * nrows), squeeze=False, sharex=True)
+    for ax in axes.flat[len(rows):]:
+        ax.set_visible(False)
     top = max(max(float(np.percentile(r["_total_us"], 99.99)), 1.0) for r in rows if len(r["_total_us"])) * 1.1
     bins = np.linspace(0, top, 120)  # one x range for every panel: cases compare at a glance
-    for ax, r in zip(axes[0], rows):
+    for ax, r in zip(axes.flat, rows):
         v = r["_total_us"]
         ax.hist(v, bins=bins, log=True, label=f"{r['frames']} frames")
         for qv, ls, name in ((r["median_us"], "-", "median"), (r["p99_us"], "--", "p99"),
@@ -328,27 +372,54 @@ def _histogram(rows: list[dict], path: Path) -> None:
         ax.set_title(f"{r['case']} (safety on, {r['missed_frames']} missed)", fontsize=9)
         ax.set_xlabel("WFS frame write -> DM post (µs)")
         ax.legend(fontsize=7, loc="upper right")
-    axes[0][0].set_ylabel("frames")
+    for row_axes in axes:
+        row_axes[0].set_ylabel("frames")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
 def _print_table(rows: list[dict]) -> None:
-    print(f"{'case':<18}{'posted':>8}{'warm-up':>8}{'seen':>8}{'missed':>7}{'errors':>7}{'unread':>7}"
+    print(f"{'case':<34}{'posted':>8}{'warm-up':>8}{'seen':>8}{'missed':>7}{'errors':>7}{'unread':>7}"
           f"{'trips':>6}{'median':>8}{'p99':>8}{'p99.9':>8}{'max':>8}{'infer':>7}{'overhead':>9}{'2nd':>6}"
           f"{'late':>7}")
     for r in rows:
-        print(f"{r['case']:<18}{r['posted']:>8}{r['warmup_frames']:>8}{r['frames']:>8}{r['missed_frames']:>7}"
+        print(f"{r['case']:<34}{r['posted']:>8}{r['warmup_frames']:>8}{r['frames']:>8}{r['missed_frames']:>7}"
               f"{r['errors']:>7}{r['unread']:>7}{r['trips']:>6}{r['median_us']:>8.1f}{r['p99_us']:>8.1f}"
               f"{r['p999_us']:>8.1f}{r['max_us']:>8.1f}{r['inference_median_us']:>7.1f}"
               f"{r['overhead_median_us']:>9.1f}{r['secondary_median_us']:>6.1f}{r['writer_late_posts']:>7}"
               + ("" if r["accounted"] else "  (accounting does not add up)"))
     print("(µs, medians unless named; posted = warm-up + seen + missed + errors + unread; overhead = total - "
           "inference + 2nd, 2nd = the writes after the DM post; late = camera posts > 1 period late)")
-    print("stages (median µs): " + "; ".join(
-        f"{r['case']}: " + " ".join(f"{k} {v['median_us']:.1f}" for k, v in r["stages"].items() if k != "period")
-        for r in rows))
+    stage_names = [k for k in rows[0]["stages"] if k != "period"] if rows else []
+    print(f"\n{'stages, median µs':<34}" + "".join(f"{k:>11}" for k in stage_names))
+    for r in rows:
+        print(f"{r['case']:<34}" + "".join(f"{r['stages'][k]['median_us']:>11.1f}" for k in stage_names))
+    _print_ratios(rows)
+
+
+def _print_ratios(rows: list[dict]) -> None:
+    """Each case's median overhead and total against the reference hot path's in the same conditions."""
+    ref = {}
+    for r in rows:
+        if r.get("hotpath") == "reference" and "@in-process" not in r["case"]:
+            ref.setdefault((r["engine"], r["rate_hz"], r["wait_mode"]), []).append(r)
+    lines = []
+    for r in rows:
+        base = ref.get((r["engine"], r["rate_hz"], r["wait_mode"]))
+        if not base or r.get("hotpath") == "reference" or "@in-process" in r["case"]:
+            continue
+        ov = np.median([b["overhead_median_us"] for b in base])
+        tot = np.median([b["median_us"] for b in base])
+        r["overhead_ratio_to_reference"] = r["overhead_median_us"] / ov if ov else None
+        r["total_ratio_to_reference"] = r["median_us"] / tot if tot else None
+        lines.append(f"{r['case']:<34}{r['overhead_median_us']:>9.1f} / {ov:<8.1f}"
+                     f"{r['overhead_ratio_to_reference']:>7.2f}{r['median_us']:>9.1f} / {tot:<8.1f}"
+                     f"{r['total_ratio_to_reference']:>7.2f}")
+    if lines:
+        print(f"\n{'vs reference (same engine, rate, wait)':<34}{'overhead / ref':>20}{'ratio':>7}"
+              f"{'total / ref':>20}{'ratio':>7}")
+        print("\n".join(lines))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -359,9 +430,15 @@ def main(argv: list[str] | None = None) -> int:
         return subprocess.call([sys.executable, "-m", "rtc.bench.peer", *(sys.argv[1:] if argv is None else argv)])
     rates = [float(r) for r in args.rates.split(",") if r]
     names = [e.strip() for e in args.engines.split(",") if e.strip()]
-    bad = [n for n in names if n not in SHIPPED]
-    if bad or args.frames < 1 or args.warmup < 0:
-        print(f"rtc bench loop: unknown engine {bad} (choose {', '.join(SHIPPED)}), frames < 1 or warmup < 0",
+    hotpaths = [h.strip() for h in args.hotpaths.split(",") if h.strip()] or [""]
+    modes = [m.strip() for m in args.wait_modes.split(",") if m.strip()] or [None]
+    from rtc.daemon.loop import HOTPATHS
+
+    bad = ([n for n in names if n not in SHIPPED] + [h for h in hotpaths if h and h not in HOTPATHS]
+           + [m for m in modes if m is not None and m not in WAIT_MODES])
+    if bad or args.frames < 1 or args.warmup < 0 or args.repeats < 1:
+        print(f"rtc bench loop: unknown {', '.join(bad) or 'value'} (engines {', '.join(SHIPPED)}; hot paths "
+              f"{', '.join(HOTPATHS)}; wait modes {', '.join(WAIT_MODES)}), or frames < 1, warmup < 0, repeats < 1",
               file=sys.stderr)
         return 2
     cpus = sorted(os.sched_getaffinity(0))
@@ -374,7 +451,9 @@ def main(argv: list[str] | None = None) -> int:
           f"loop CPU {loop_cpu}, writer CPU {writer_cpu}, SCHED_FIFO {args.fifo or 'off'} (camera "
           f"{(args.fifo if args.writer_fifo is None else args.writer_fifo) or 'off'}), spin {args.spin_us:g} µs, "
           f"camera spin {args.writer_spin_us:g} µs, telemetry {args.telemetry_hz:g} Hz, camera: each engine's "
-          f"flat-wavefront reference at 2e4 photons with photon noise; CNN: {args.model or 'as shipped'}",
+          f"flat-wavefront reference at 2e4 photons with photon noise; CNN: {args.model or 'as shipped'}; hot "
+          f"paths {args.hotpaths or 'as shipped'}; wait modes {args.wait_modes or 'from --spin-us'}; "
+          f"repeats {args.repeats}",
           flush=True)
     stalls = None
     if args.probe_s > 0:
@@ -386,17 +465,30 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     with tempfile.TemporaryDirectory(prefix="rtc_bench_loop_") as tmp:
         work = Path(tmp)
-        for rate in rates:
-            for name in names:
-                print(f"running {name} @ {rate:g} Hz ...", file=sys.stderr, flush=True)
-                rows.append(run_case(rate, name, args.frames, args.warmup, loop_cpu, writer_cpu, args.fifo, work,
-                                     args.spin_us, args.telemetry_hz, args.writer_spin_us, args.writer_fifo,
-                                     args.model if name == "cnn" else None))
-        if args.in_process:
-            for name in names:
-                print(f"running {name} in process ...", file=sys.stderr, flush=True)
-                rows.append(run_in_process(name, args.frames, args.warmup, work,
-                                           args.model if name == "cnn" else None))
+        for rep in range(args.repeats):
+            tag = f" (repeat {rep + 1}/{args.repeats})" if args.repeats > 1 else ""
+            for rate in rates:
+                for name in names:
+                    for mode in modes:
+                        spin = args.spin_us if mode is None else spin_for(mode, rate, args.spin_us)
+                        for hp in hotpaths:
+                            print(f"running {name} @ {rate:g} Hz, {wait_mode_of(spin, rate)}"
+                                  f"{', ' + hp if hp else ''}{tag} ...", file=sys.stderr, flush=True)
+                            row = run_case(rate, name, args.frames, args.warmup, loop_cpu, writer_cpu, args.fifo,
+                                           work, spin, args.telemetry_hz, args.writer_spin_us, args.writer_fifo,
+                                           args.model if name == "cnn" else None,
+                                           tag=f"{name}_{int(rate)}_{len(rows)}", hotpath=hp)
+                            row["repeat"] = rep + 1
+                            rows.append(row)
+            if args.in_process:
+                for name in names:
+                    for hp in hotpaths:
+                        print(f"running {name} in process{', ' + hp if hp else ''}{tag} ...", file=sys.stderr,
+                              flush=True)
+                        row = run_in_process(name, args.frames, args.warmup, work,
+                                             args.model if name == "cnn" else None, hp)
+                        row["repeat"] = rep + 1
+                        rows.append(row)
     _print_table(rows)
     png = args.png or (args.json.with_suffix(".png") if args.json else Path("out") / "bench_loop.png")
     try:

@@ -64,6 +64,10 @@ def _build_parser() -> argparse.ArgumentParser:
                    help="seconds of the machine stall probe on the loop CPU before the cases (default 0: skip)")
     p.add_argument("--png", type=Path, help=argparse.SUPPRESS)  # rtc bench loop's; refused with --peer
     p.add_argument("--in-process", action="store_true", help=argparse.SUPPRESS)  # likewise
+    p.add_argument("--wait-modes", default="", help=argparse.SUPPRESS)  # likewise: our wait is --spin-us
+    p.add_argument("--repeats", type=int, default=1, help=argparse.SUPPRESS)  # likewise: --peer-repeats
+    p.add_argument("--hotpaths", default="", help="our loop's realtime.hotpath, one of reference, trimmed, folded "
+                   "(default: as shipped)")
     add_peer_arguments(p, default_peer="pyrtc")
     return p
 
@@ -87,7 +91,8 @@ def peer_kit(work: Path) -> PeerKit:
 
 def run_ours_case(rate_hz: float, engine_name: str, frames: int, warmup: int, loop_cpu: int | None,
                   writer_cpu: int | None, fifo: int, work: Path, spin_us: float = 0.0, telemetry_hz: float = 5.0,
-                  writer_spin_us: float = 250.0, model: str | None = None, writer_fifo: int | None = None) -> dict:
+                  writer_spin_us: float = 250.0, model: str | None = None, writer_fifo: int | None = None,
+                  hotpath: str = "") -> dict:
     """Our daemon as ``rtc bench loop`` runs it (:func:`rtc.bench.loop.run_case`), keeping per-frame endpoints.
 
     Returns ``rtc bench loop``'s row plus ``modal_us`` (camera post -> modes out of the engine) and ``dm_us``
@@ -97,7 +102,7 @@ def run_ours_case(rate_hz: float, engine_name: str, frames: int, warmup: int, lo
 
     row = bl.run_case(rate_hz, engine_name, frames, warmup, loop_cpu, writer_cpu, fifo, work, spin_us,
                       telemetry_hz, writer_spin_us, writer_fifo, model if engine_name == "cnn" else None,
-                      tag=f"{engine_name}_{int(rate_hz)}_{len(os.listdir(work))}", label="rtc ")
+                      tag=f"{engine_name}_{int(rate_hz)}_{len(os.listdir(work))}", label="rtc ", hotpath=hotpath)
     row["case"] = f"{engine_name}@{rate_hz:g}Hz"
     row["modal_us"], row["dm_us"] = row.pop("_modal_us"), row.pop("_dm_us")
     return row
@@ -191,7 +196,7 @@ def run_peer_cases(args: argparse.Namespace, work: Path, peer_version: str) -> l
                     print(f"[{rep + 1}] rtc {name} @ {rate:g} Hz ...", file=sys.stderr, flush=True)
                     o = run_ours_case(rate, name, args.frames, args.warmup, loop_cpu, writer_cpu, args.fifo, work,
                                       args.spin_us, args.telemetry_hz, args.writer_spin_us, args.model,
-                                      args.writer_fifo)
+                                      args.writer_fifo, getattr(args, "hotpaths", "").strip())
                     settings.after_case()
                     missed = o["posted"] - o["warmup_frames"] - o["frames"]
                     for ep in ("modal", "dm"):
@@ -254,8 +259,10 @@ def run_from_args(args: argparse.Namespace) -> int:
         print(f"rtc bench loop --peer: unknown engine {bad} (linear, cnn), frames < 1, warmup < 0 or "
               f"peer-repeats < 1", file=sys.stderr)
         return 2
-    if getattr(args, "png", None) or getattr(args, "in_process", False):
-        print("rtc bench loop --peer: --png and --in-process are not part of the peer comparison", file=sys.stderr)
+    if (getattr(args, "png", None) or getattr(args, "in_process", False) or getattr(args, "wait_modes", "")
+            or getattr(args, "repeats", 1) != 1 or "," in getattr(args, "hotpaths", "")):
+        print("rtc bench loop --peer: --png, --in-process, --wait-modes and --repeats are not part of the peer "
+              "comparison (use --spin-us, --peer-repeats; one --hotpaths value)", file=sys.stderr)
         return 2
     machine = describe("onnxruntime") | {DIST_KEY: version}
     print("\n".join(header_lines(machine)) + "\n" + _settings_line(args, version), flush=True)

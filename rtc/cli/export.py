@@ -1,5 +1,7 @@
 """``rtc export CHECKPOINT --out DIR``: trained checkpoint -> ONNX FP32 + FP16 (+ int8) with metadata, validated.
 
+``rtc export --int8-of X_fp32.onnx`` (re)writes the int8 sibling ``X_int8.onnx`` of an exported FP32 file.
+
 Where it sits: after ``rtc train`` (which writes ``checkpoint_best.pt``), before the daemon's ``load_engine(DIR)``.
 Validation frames come from ``--data`` (a training dataset directory; the last chunk's first ``--n-val`` frames)
 or are seeded random frames. The errors (relative rms) are printed, stored in ``DIR/export_report.json`` and in
@@ -18,21 +20,51 @@ import numpy as np
 
 def _build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="rtc export", description=__doc__.split("\n\n")[0])
-    p.add_argument("checkpoint", type=Path, help="checkpoint .pt written by rtc train")
-    p.add_argument("--out", type=Path, required=True, help="output directory (model_fp32.onnx, model_fp16.onnx, ...)")
+    p.add_argument("checkpoint", type=Path, nargs="?", help="checkpoint .pt written by rtc train")
+    p.add_argument("--out", type=Path, help="output directory (model_fp32.onnx, model_fp16.onnx, ...)")
+    p.add_argument("--int8-of", type=Path, metavar="X_fp32.onnx",
+                   help="instead: write X_int8.onnx next to this FP32 file (validation frames from --data, else "
+                        "drawn from the simulator its metadata names)")
     p.add_argument("--data", type=Path, help="dataset directory for validation frames")
     p.add_argument("--n-val", type=int, default=256, help="validation frames (default 256)")
     p.add_argument("--int8", action="store_true",
-                   help="also write model_int8.onnx: fp32 with the linear path in 8 bits (MatMulNBits), picked on "
-                        "the CPU when it is faster and within its stored accuracy bound there")
+                   help="also write model_int8.onnx: fp32 convolutions, the linear path and the (centred) head in 8 "
+                        "bits (MatMulNBits), picked on the CPU when it is faster and within its stored accuracy "
+                        "bound there")
     p.add_argument("--no-fp16", action="store_true", help="skip the FP16 file")
     p.add_argument("--fp16-tol", type=float, default=2e-3, help="max FP16-vs-FP32 relative rms error (2e-3)")
     p.add_argument("--ort-tol", type=float, default=1e-5, help="max ORT-vs-torch relative rms error (1e-5)")
     return p
 
 
+def _int8_of(args) -> int:
+    from rtc.offline.ship import remake_int8
+
+    if not args.int8_of.is_file():
+        print(f"rtc export: {args.int8_of}: no such file", file=sys.stderr)
+        return 2
+    x = None
+    if args.data is not None:
+        from engines.training import ChunkDataset
+
+        x = np.asarray(ChunkDataset(args.data).chunks[-1][0][:args.n_val], np.float32)
+    try:
+        print(f"rtc export: quantising {args.int8_of.name} ({args.n_val} validation frames) ...", file=sys.stderr,
+              flush=True)
+        print(json.dumps(remake_int8(args.int8_of, x, args.n_val), indent=2))
+    except (ValueError, OSError) as exc:
+        print(f"rtc export: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = _build_parser().parse_args(argv)
+    parser = _build_parser()
+    args = parser.parse_args(argv)
+    if args.int8_of is not None:
+        return _int8_of(args)
+    if args.checkpoint is None or args.out is None:
+        parser.error("give CHECKPOINT and --out (or --int8-of X_fp32.onnx)")
     from engines.errors import EngineError
     from engines.metadata import ModelMetadata, code_version
     from engines.training import (

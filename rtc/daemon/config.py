@@ -148,6 +148,10 @@ class RealtimeConfig:
     # timed waits of the loop thread (spin_us's block before polling) fire this close to their deadline; the
     # kernel's default for normal threads is 50 µs late. 0: leave it.
     timer_slack_ns: int = field(default=1, metadata=bounds(0, 10_000_000))
+    # implementation of the frame (rtc/daemon/loop.py): "trimmed" (zero-copy read, DM sum into shared memory;
+    # equal to "reference" bit for bit), "reference" (the plain one, kept as the baseline), "folded" (trimmed +
+    # a linear engine's preprocessing folded into its matrix; equal to float32 round-off)
+    hotpath: str = field(default="trimmed", metadata=choices("reference", "trimmed", "folded"))
 
 
 @dataclass(frozen=True)

@@ -12,20 +12,21 @@ loop's buffers: they use the loop API below, whose requests run in the loop thre
 or within :data:`~rtc.daemon.waiter.REQUEST_SLICE_S` when no frame comes, and hand a prepared engine over
 through one reference, swapped at a frame boundary. Everything the per-frame path touches is preallocated.
 
-Three implementations of the frame, chosen at construction (``RtcLoop(cfg, hotpath=...)``), with the same
-outputs: ``"reference"`` (:meth:`RtcLoop._step_reference`, the plain one and the default, the baseline of ``rtc
-bench hotpath`` and of the equality tests) and ``"trimmed"`` (:func:`rtc.daemon.hotpath.step_trimmed`, opt-in: it
-equals the reference bit for bit frame by frame in the tests, but the shipped CNN loop on ``rtc sim`` in lockstep
-did not converge with it, 887-909 nm closed against 970 nm open, cause not found yet): the
-camera frame is used in place in the stream's mapping and checked for an overwrite after use (taken once more,
-then copied), the preprocessing writes straight into the engine's input buffer (ONNX Runtime's bound input),
+Three implementations of the frame, chosen by ``realtime.hotpath`` (or ``RtcLoop(cfg, hotpath=...)``), with the
+same outputs: ``"trimmed"`` (:func:`rtc.daemon.hotpath.step_trimmed`, the default), ``"reference"``
+(:meth:`RtcLoop._step_reference`, the plain one: the baseline of ``rtc bench hotpath`` / ``rtc bench loop
+--hotpaths`` and of the equality tests) and ``"folded"``. Trimmed: the camera frame is used in place in the
+stream's mapping and checked for an overwrite after use (taken once more, then copied), the preprocessing writes straight into the engine's input buffer (ONNX Runtime's bound input),
 the NaN test of a closed loop is folded into the controller's clip test (ping-pong integrator buffers), and the
 DM sum is computed once and stored straight into the DM stream; ``tests/rtc/daemon/test_hotpath.py`` checks
 modeval, modecmd and the DM command bit for bit against the reference. ``"folded"`` adds, for a linear engine,
 the preprocessing folded into the control matrix (:class:`engines.linear_engine.FoldedLinear`: equal to
 float32 round-off, not bitwise; the ``wfsim`` frames still come from the preprocessor). Decision: the DM
 saturation check stays before the DM post in every variant: after it, a trip would reach the DM one frame
-later, to save three small ufuncs (its sum is shared with the post, so it costs little before).
+later, to save three small ufuncs (its sum is shared with the post, so it costs little before). The trimmed
+path was opt-in while one end-to-end run of the shipped CNN loop had not converged with it; that was not seen
+again in 18 runs of the six shipped configs on ``rtc sim`` after the divergence interlock's false trip was fixed,
+nor in the full test suite run with it as the default.
 """
 
 from __future__ import annotations
@@ -82,8 +83,8 @@ class RtcLoop(LoopApi):
         Use this engine instead of loading ``cfg.engine.path`` (tests, benchmark; not model-checked).
     m2c : ndarray, optional
         Use this modes-to-command matrix instead of loading ``cfg.dm.m2c``.
-    hotpath : str
-        One of :data:`HOTPATHS` (module docstring); "reference" by default.
+    hotpath : str, optional
+        One of :data:`HOTPATHS` (module docstring); default: the config's ``realtime.hotpath``.
 
     The loop API (what other threads may ask and read) is :class:`~rtc.daemon.loop_api.LoopApi`.
 
@@ -93,7 +94,8 @@ class RtcLoop(LoopApi):
     """
 
     def __init__(self, cfg: LoopConfig, engine=None, m2c: np.ndarray | None = None,
-                 hotpath: str = "reference") -> None:
+                 hotpath: str | None = None) -> None:
+        hotpath = cfg.realtime.hotpath if hotpath is None else hotpath
         if hotpath not in HOTPATHS:
             raise DaemonConfigError(f"hotpath: {hotpath!r} is not one of {', '.join(HOTPATHS)}")
         self.hotpath = hotpath

@@ -11,7 +11,9 @@ import json
 import shutil
 from pathlib import Path
 
-__all__ = ["ship"]
+import numpy as np
+
+__all__ = ["ship", "remake_int8", "validation_frames"]
 
 
 def ship(summary: dict, dest: str | Path, name: str, command: str, *, ran_as: str = "",
@@ -39,7 +41,7 @@ def ship(summary: dict, dest: str | Path, name: str, command: str, *, ran_as: st
              f"{name}_linear_unmod.npz": out / "linear_unmod.npz"}
     if "fp16" in summary["export"]["files"]:
         files[f"{name}_cnn_fp16.onnx"] = Path(summary["export"]["files"]["fp16"])
-    if "int8" in summary["export"]["files"]:  # fp32 + int8 linear path: the CPU loader's faster accurate choice
+    if "int8" in summary["export"]["files"]:  # fp32 + int8 dense layers: the CPU loader's faster accurate choice
         files[f"{name}_cnn_int8.onnx"] = Path(summary["export"]["files"]["int8"])
     if (out / "linear_mod.npz").exists():
         files[f"{name}_linear_mod.npz"] = out / "linear_mod.npz"
@@ -87,3 +89,40 @@ def ship(summary: dict, dest: str | Path, name: str, command: str, *, ran_as: st
     for mag in dr["magnitudes"]:
         print(summary_table(dr, mag) + "\n")
     return doc
+
+
+def validation_frames(fp32_path: str | Path, n: int, seed: int = 0) -> np.ndarray:
+    """``n`` preprocessed frames (n, 4, P, P) for the simulator and sensor a model was made for (its metadata's
+    ``sim`` and ``sensor``): wavefronts log-uniform 5-400 nm rms, PSD index -2.5 to -1.5, magnitudes 0-12, a
+    quarter noiseless; seeded."""
+    from engines import load_engine
+    from rtc.offline.datagen import SampleDrawer, sim_bench
+    from rtc.offline.screens import draw_log_uniform
+    from rtc.offline.sensing import SimSensor
+
+    meta = load_engine(fp32_path, provider="cpu", warmup=0, precision="fp32").metadata
+    extra = meta.extra if isinstance(meta.extra, dict) else {}
+    sim, sensor = str(extra.get("sim") or ""), str(extra.get("sensor") or "unmodulated")
+    if not sim:
+        raise ValueError(f"{fp32_path}: its metadata names no simulator ('sim'): give --data")
+    rng = np.random.default_rng(seed)
+    drawer = SampleDrawer(SimSensor(sim_bench(sim, seed=seed), sensor == "modulated"))
+    mag = rng.uniform(0.0, 12.0, n)
+    mag[rng.random(n) < 0.25] = np.nan
+    return drawer.make(rng, draw_log_uniform(rng, 5.0, 400.0, n), rng.uniform(-2.5, -1.5, n), mag)["x"]
+
+
+def remake_int8(fp32_path: str | Path, x: np.ndarray | None = None, n_val: int = 256, seed: int = 0) -> dict:
+    """Write (again) ``X_int8.onnx`` next to ``X_fp32.onnx`` (:func:`engines.training.quantize.make_int8_sibling`),
+    its accuracy bound measured on ``x`` or on :func:`validation_frames`. Returns the errors and the layout."""
+    from engines.training.quantize import make_int8_sibling
+
+    fp32_path = Path(fp32_path)
+    if not fp32_path.name.endswith("_fp32.onnx"):
+        raise ValueError(f"{fp32_path}: the FP32 file must be named X_fp32.onnx (its sibling is X_int8.onnx)")
+    dst = fp32_path.with_name(fp32_path.name[: -len("_fp32.onnx")] + "_int8.onnx")
+    frames = validation_frames(fp32_path, n_val, seed) if x is None else x
+    got = make_int8_sibling(fp32_path, dst, frames)
+    if got is None:
+        raise ValueError(f"{fp32_path}: nothing to quantise (no dense layer of the exported layout)")
+    return {"file": str(dst), "n_val": int(len(frames)), **got}

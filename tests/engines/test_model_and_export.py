@@ -121,7 +121,7 @@ def test_fp16_within_tolerance_of_fp32_and_reported_truthfully(exported):
     assert report["errors"]["fp16_weights_vs_fp32"] < FP16_TOL
     assert e32.precision_executed == "fp32"
     assert e16.precision_executed == "fp32 (fp16 model upcast by CPUExecutionProvider)"
-    assert load_engine(out / "model_int8.onnx", provider="cpu").precision_executed.startswith("fp32 + int8 weights")
+    assert load_engine(out / "model_int8.onnx", provider="cpu").precision_executed.startswith("fp32 convolutions + 1 MatMulNBits (int8 weights")
 
 
 def test_onnx_engine_conformance(exported):

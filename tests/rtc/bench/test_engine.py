@@ -48,3 +48,21 @@ def test_exporter_messages_stay_out_of_the_table(tmp_path, capfd):
     assert all(len(line.split()) >= 7 for line in table[head + 1:])  # only table rows after the header
     noisy = [line for line in captured.err.splitlines() if "quantiz" in line.lower() and "kept out" not in line]
     assert not noisy, noisy
+
+
+@pytest.mark.bench
+def test_bench_engine_times_shipped_files_at_a_given_precision(tmp_path):
+    from rtc.bench.engine import main
+    from rtc.paths import MODELS_DIR
+
+    out = tmp_path / "bench.json"
+    fp32 = str(MODELS_DIR / "small_cnn_fp32.onnx")
+    int8 = str(MODELS_DIR / "small_cnn_int8.onnx")
+    assert main(["--sizes", "", "--iters", "20", "--providers", "cpu", "--model", f"{fp32}@fp32",
+                 "--model", int8, "--model", fp32, "--json", str(out)]) == 0
+    rows = {r["case"]: r for r in json.loads(out.read_text())}
+    assert rows["model:small_cnn_fp32.onnx@fp32"]["precision_executed"] == "fp32"
+    assert "MatMulNBits" in rows["model:small_cnn_int8.onnx"]["precision_executed"]
+    auto = next(r for c, r in rows.items() if c.startswith("model:small_cnn_fp32.onnx->"))
+    assert auto["selection"]["chosen"] in ("fp32", "int8")  # auto: the loader's measured pick
+    assert main(["--sizes", "", "--iters", "5", "--providers", "cpu", "--model", f"{int8}@fp32"]) == 1

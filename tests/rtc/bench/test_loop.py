@@ -32,7 +32,7 @@ def test_bench_loop_accounts_for_every_posted_frame(tmp_path):
                           "--probe-s", "0.4", "--in-process", "--json", str(out)])
     assert rc == 0
     rows = json.loads(out.read_text())
-    assert [r["case"] for r in rows] == ["linear@500Hz", "linear@in-process"]
+    assert [r["case"] for r in rows] == ["linear@500Hz/semaphore", "linear@in-process/trimmed"]
     for r in rows:
         terms = r["warmup_frames"] + r["frames"] + r["missed_frames"] + r["errors"] + r["unread"]
         assert r["accounted"] and r["posted"] == terms == 350, r
@@ -54,9 +54,41 @@ def test_bench_loop_accounts_for_every_posted_frame(tmp_path):
     assert stalls["sleep"]["wakes"] == 400 and stalls["spin"]["seconds"] >= 0.2
 
 
+@pytest.mark.bench
+@pytest.mark.slow
+def test_bench_loop_compares_hot_paths_and_wait_modes_in_one_run(tmp_path, capsys):
+    out = tmp_path / "b.json"
+    rc = bench_loop.main(["--frames", "200", "--warmup", "40", "--rates", "500", "--engines", "linear",
+                          "--hotpaths", "reference,trimmed", "--wait-modes", "semaphore,poll", "--probe-s", "0",
+                          "--json", str(out)])
+    assert rc == 0
+    rows = json.loads(out.read_text())
+    got = [(r["wait_mode"], r["hotpath"]) for r in rows]
+    assert got == [("semaphore", "reference"), ("semaphore", "trimmed"), ("poll", "reference"), ("poll", "trimmed")]
+    assert [r["spin_us"] for r in rows] == [0.0, 0.0, 2000.0, 2000.0]  # poll: spin = the period
+    for r in rows:
+        assert r["accounted"] and r["overrides"]["realtime"]["hotpath"] == r["hotpath"]
+    trimmed = [r for r in rows if r["hotpath"] == "trimmed"]
+    for r in trimmed:  # each compared with the reference of the same wait mode, in the same run
+        ref = next(b for b in rows if b["hotpath"] == "reference" and b["wait_mode"] == r["wait_mode"])
+        assert r["overhead_ratio_to_reference"] == pytest.approx(r["overhead_median_us"] / ref["overhead_median_us"])
+    assert "vs reference" in capsys.readouterr().out
+
+
+def test_wait_modes_map_to_spin_us():
+    assert bench_loop.spin_for("semaphore", 2000, 50) == 0.0
+    assert bench_loop.spin_for("poll", 2000, 50) == 500.0
+    assert bench_loop.spin_for("spin", 2000, 0) == bench_loop.DEFAULT_SPIN_US
+    assert bench_loop.spin_for("spin", 2000, 80) == 80
+    assert [bench_loop.wait_mode_of(s, 2000) for s in (0, 80, 500, 900)] == ["semaphore", "spin80", "poll", "poll"]
+
+
 def test_bench_loop_usage_errors():
     assert bench_loop.main(["--engines", "gpu"]) == 2
     assert bench_loop.main(["--frames", "0"]) == 2
+    assert bench_loop.main(["--hotpaths", "fast"]) == 2
+    assert bench_loop.main(["--wait-modes", "busy"]) == 2
+    assert bench_loop.main(["--repeats", "0"]) == 2
 
 
 def test_peer_option_hands_over_to_rtc_bench_peer(monkeypatch):

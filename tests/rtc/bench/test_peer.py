@@ -126,8 +126,11 @@ def test_loop_only_options_are_refused_not_ignored(monkeypatch, capsys, tmp_path
     monkeypatch.setattr(peer, "pyrtc_version", lambda: "9.9")
     assert peer.main(["--png", str(tmp_path / "h.png")]) == 2
     assert peer.main(["--in-process"]) == 2
+    assert peer.main(["--wait-modes", "poll"]) == 2
+    assert peer.main(["--repeats", "2"]) == 2
+    assert peer.main(["--hotpaths", "reference,trimmed"]) == 2
     assert peer.main(["--engines", "cnn,mvm"]) == 2
-    assert "--png and --in-process" in capsys.readouterr().err
+    assert "--png, --in-process, --wait-modes and --repeats" in capsys.readouterr().err
 
 
 @pytest.mark.bench
