@@ -369,7 +369,8 @@ def _histogram(rows: list[dict], path: Path) -> None:
         for qv, ls, name in ((r["median_us"], "-", "median"), (r["p99_us"], "--", "p99"),
                              (r["p999_us"], ":", "p99.9")):
             ax.axvline(qv, color="k", ls=ls, lw=0.8, label=f"{name} {qv:.0f} µs")
-        ax.set_title(f"{r['case']} (safety on, {r['missed_frames']} missed)", fontsize=9)
+        rep = f" #{r['repeat']}" if r.get("repeat", 1) > 1 or len(rows) > 1 and rows[-1].get("repeat", 1) > 1 else ""
+        ax.set_title(f"{r['case']}{rep} (safety on, {r['missed_frames']} missed)", fontsize=9)
         ax.set_xlabel("WFS frame write -> DM post (µs)")
         ax.legend(fontsize=7, loc="upper right")
     for row_axes in axes:
