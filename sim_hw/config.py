@@ -1,7 +1,8 @@
 """The simulator's configuration tree (frozen dataclasses read from TOML by conftree).
 
 One section per component of the simulated bench: ``telescope``, ``wfs``, ``dm``, ``modes``, ``atmosphere``,
-``photons``, ``camera``, ``science``, ``timing``, ``streams``. :func:`load_sim_config` reads a named config
+``photons``, ``camera``, ``science``, ``timing``, ``streams``, and ``misregistration`` (how the physical bench
+differs from the one the loop was calibrated on; all zero by default). :func:`load_sim_config` reads a named config
 shipped in ``sim_hw/configs/`` ('small', 'magaox', 'elt_toy') or a TOML path; bad values raise
 :class:`conftree.ConfigError` naming the dotted key.
 """
@@ -19,7 +20,8 @@ from conftree import ConfigError, bounds, choices
 
 __all__ = [
     "SimConfig", "TelescopeConfig", "WfsConfig", "DmConfig", "ModesConfig", "AtmosphereConfig", "PhotonsConfig",
-    "CameraConfig", "ScienceConfig", "TimingConfig", "StreamsConfig", "load_sim_config", "config_names",
+    "CameraConfig", "ScienceConfig", "TimingConfig", "StreamsConfig", "MisregistrationConfig", "load_sim_config",
+    "config_names",
     "config_hash",
 ]
 
@@ -98,6 +100,22 @@ class DmConfig:
     crosstalk: float = field(default=0.15, metadata=bounds(0.01, 0.9))
     pitch_m: float = field(default=0.0, metadata=bounds(0.0, 10.0))        # 0 -> D / n_act
     stroke_um: float = field(default=1.75, metadata=bounds(0.01, 100.0))   # |surface| limit per actuator
+
+
+@dataclass(frozen=True)
+class MisregistrationConfig:
+    """Physical bench vs the calibrated one: the modal basis, M2C and reconstructors stay nominal.
+
+    The DM actuator grid is rotated about the pupil centre by ``dm_rotation_deg`` (counter-clockwise from +x to +y,
+    x the column and y the row index), then shifted by ``dm_shift_act`` = (x, y) actuator pitches; only the surface
+    the simulator applies uses the moved influence functions. ``wfs_pupil_shift_px`` = (x, y) shifts the four pupil
+    images on the WFS detector by that many detector pixels (a phase ramp after the pyramid: the PSF on the
+    pyramid apex does not move).
+    """
+
+    dm_shift_act: tuple[float, float] = field(default=(0.0, 0.0), metadata=bounds(-2.0, 2.0))
+    dm_rotation_deg: float = field(default=0.0, metadata=bounds(-45.0, 45.0))
+    wfs_pupil_shift_px: tuple[float, float] = field(default=(0.0, 0.0), metadata=bounds(-2.0, 2.0))
 
 
 @dataclass(frozen=True)
@@ -234,6 +252,7 @@ class SimConfig:
     science: ScienceConfig = field(default_factory=ScienceConfig)
     timing: TimingConfig = field(default_factory=TimingConfig)
     streams: StreamsConfig = field(default_factory=StreamsConfig)
+    misregistration: MisregistrationConfig = field(default_factory=MisregistrationConfig)
 
     def __post_init__(self):
         if self.modes.kind == "petals+fourier" and self.telescope.pupil != "elt_toy":

@@ -3,6 +3,11 @@
 The DM is separable: its surface is ``Gy @ C @ Gx.T`` with ``G`` the (N, n_act) 1-D Gaussian profiles, so one
 update costs two small matrix products instead of an (N^2, n_act^2) influence matrix product. Commands are um of
 mirror surface per actuator (MagAO-X convention); the OPD is twice the surface, in nm.
+
+Misregistration (``shift_act``, ``rotation_deg``) moves the physical actuator grid against the pupil; the nominal
+:attr:`DeformableMirror.profiles` (what the modal basis and the M2C are built on) do not move. A shift keeps the
+surface separable (shifted profiles); a rotation makes each actuator's Gaussian a product of its own x and y
+profiles, so the surface is ``(Gy * c) @ Gx.T`` over all n_act^2 actuators (isotropic Gaussians stay exact).
 """
 
 from __future__ import annotations
@@ -14,13 +19,15 @@ from .errors import SimShapeError
 __all__ = ["DeformableMirror", "gaussian_profiles"]
 
 
-def gaussian_profiles(n: int, diameter_m: float, n_act: int, pitch_m: float, crosstalk: float) -> np.ndarray:
+def gaussian_profiles(n: int, diameter_m: float, n_act: int, pitch_m: float, crosstalk: float,
+                      centres_m: np.ndarray | None = None) -> np.ndarray:
     """(n, n_act) 1-D influence profiles: exp(-x^2 / 2 sigma^2), sigma = pitch / sqrt(-2 ln crosstalk).
 
     ``crosstalk`` is the influence at the neighbouring actuator (0.15 for Boston Micromachines MEMS, as hcipy).
+    ``centres_m`` (any length) replaces the nominal actuator positions, m from the pupil centre.
     """
     x = (np.arange(n) - (n - 1) / 2) * (diameter_m / n)
-    a = (np.arange(n_act) - (n_act - 1) / 2) * pitch_m
+    a = (np.arange(n_act) - (n_act - 1) / 2) * pitch_m if centres_m is None else np.asarray(centres_m, float)
     sigma = pitch_m / np.sqrt(-2.0 * np.log(crosstalk))
     return np.exp(-((x[:, None] - a[None, :]) ** 2) / (2 * sigma**2))
 
@@ -36,17 +43,44 @@ class DeformableMirror:
         Pupil grid pixels across the diameter.
     diameter_m : float
         Pupil diameter, m.
+    shift_act : (float, float)
+        Misregistration: (x, y) shift of the actuator grid against the pupil, actuator pitches.
+    rotation_deg : float
+        Misregistration: rotation of the grid about the pupil centre (before the shift), degrees, from +x to +y.
     """
 
-    def __init__(self, cfg, n: int, diameter_m: float):
-        self.n_act = cfg.n_act
+    def __init__(self, cfg, n: int, diameter_m: float, shift_act: tuple[float, float] = (0.0, 0.0),
+                 rotation_deg: float = 0.0):
+        self.n_act = na = cfg.n_act
         self.n = n
-        self.pitch_m = cfg.pitch_m or diameter_m / cfg.n_act
+        self.pitch_m = p = cfg.pitch_m or diameter_m / cfg.n_act
         self.stroke_um = cfg.stroke_um
-        self.profiles = gaussian_profiles(n, diameter_m, cfg.n_act, self.pitch_m, cfg.crosstalk)
-        self._g32 = self.profiles.astype(np.float32)
-        self._g32t = np.ascontiguousarray(self._g32.T)
+        self.shift_act = (float(shift_act[0]), float(shift_act[1]))
+        self.rotation_deg = float(rotation_deg)
+        self.profiles = gaussian_profiles(n, diameter_m, na, p, cfg.crosstalk)   # nominal: the calibrated model
+        self._gy = self._gxt = None
+        sx, sy = self.shift_act[0] * p, self.shift_act[1] * p
+        a = (np.arange(na) - (na - 1) / 2) * p
+        if self.rotation_deg:
+            ay, ax = np.meshgrid(a, a, indexing="ij")      # actuator (iy, ix) at (ax, ay); command order row-major
+            t = np.deg2rad(self.rotation_deg)
+            cx = (ax * np.cos(t) - ay * np.sin(t)).ravel() + sx
+            cy = (ax * np.sin(t) + ay * np.cos(t)).ravel() + sy
+            self._gy = gaussian_profiles(n, diameter_m, na, p, cfg.crosstalk, cy).astype(np.float32)
+            self._gxt = np.ascontiguousarray(gaussian_profiles(n, diameter_m, na, p, cfg.crosstalk, cx)
+                                             .astype(np.float32).T)
+            self._g32 = self._g32t = None
+        else:
+            gy = gaussian_profiles(n, diameter_m, na, p, cfg.crosstalk, a + sy) if sy else self.profiles
+            gx = gaussian_profiles(n, diameter_m, na, p, cfg.crosstalk, a + sx) if sx else self.profiles
+            self._g32 = gy.astype(np.float32)
+            self._g32t = np.ascontiguousarray(gx.astype(np.float32).T)
         self.clipped = 0   # actuators clipped at the stroke limit by the last call
+
+    @property
+    def misregistered(self) -> bool:
+        """True when the physical grid is shifted or rotated against the nominal one."""
+        return bool(self.rotation_deg or any(self.shift_act))
 
     def _as_grid(self, command_um: np.ndarray) -> np.ndarray:
         c = np.asarray(command_um, np.float32)
@@ -65,6 +99,8 @@ class DeformableMirror:
     def surface_um(self, command_um: np.ndarray) -> np.ndarray:
         """Mirror surface (um) over the pupil grid, (N, N) float32, after the stroke limit."""
         c = self.clip(command_um)
+        if self._gy is not None:
+            return (self._gy * c.reshape(1, -1)) @ self._gxt
         return self._g32 @ c @ self._g32t
 
     def opd_nm(self, command_um: np.ndarray) -> np.ndarray:

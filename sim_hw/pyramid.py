@@ -14,6 +14,10 @@ Modulation (radius r lambda/D, ``n_steps`` points) uses the fast method: one for
 point with the pyramid mask (and the field stop on it) shifted analytically by r lambda/D, the facet surface
 averaged over each focal pixel, intensities averaged; ``modulation_method = "exact"`` tilts the input instead
 (two FFTs per point, identical to hcipy's slow method). Orientation: hcipy's frame is this one rotated by 180 degrees.
+
+``pupil_shift_px`` (misregistration of the WFS camera) multiplies the pyramid mask by a linear phase ramp: the
+re-imaged detector field, the inverse FFT of the masked focal field, moves by that many detector pixels (sub-pixel
+exact, the four pupils together), while the PSF on the apex does not move.
 """
 
 from __future__ import annotations
@@ -39,9 +43,12 @@ class PyramidSensor:
         Modulate with ``wfs.modulation_lambda_over_d`` over ``wfs.n_steps`` points.
     photons : float
         Photons entering the pupil per frame (the frame sums to this minus what falls outside the detector).
+    pupil_shift_px : (float, float)
+        (x, y) shift of the four pupil images on the detector, detector pixels (0: the nominal geometry).
     """
 
-    def __init__(self, pupil: np.ndarray, wfs, modulated: bool = False, photons: float = 1.0):
+    def __init__(self, pupil: np.ndarray, wfs, modulated: bool = False, photons: float = 1.0,
+                 pupil_shift_px: tuple[float, float] = (0.0, 0.0)):
         n = wfs.n_pupil
         if pupil.shape != (n, n):
             raise SimShapeError(f"pupil has shape {pupil.shape}, expected ({n}, {n}) for wfs.pupil_box_px="
@@ -91,6 +98,12 @@ class PyramidSensor:
             phase = -np.pi * self.sep * (_pixel_mean_abs(u + ay, m)[:, None] + _pixel_mean_abs(u + ax, m)[None, :])
             shifted_stop = np.hypot(uy, ux) * m <= self._r_stop_px
             masks[i] = (shifted_stop * np.exp(1j * phase)).astype(np.complex64)
+        self.pupil_shift_px = (float(pupil_shift_px[0]), float(pupil_shift_px[1]))
+        if any(self.pupil_shift_px):
+            # ifft(F exp(-2 pi i u s)) = g(x - s): the detector image moves by +s simulation pixels
+            sx, sy = (v * self.b for v in self.pupil_shift_px)
+            ramp = np.exp(-2j * np.pi * (u[:, None] * sy + u[None, :] * sx)).astype(np.complex64)
+            masks *= ramp
         self._masks = masks
         self._field = np.zeros((m, m), np.complex64)
         self._stop = stop

@@ -1,8 +1,9 @@
 """The simulated bench as one object: every physics component of a config, with no streams.
 
 ``build_bench(cfg, seed)`` wires pupil -> atmosphere -> DM -> pyramid WFS -> EMCCD camera, plus the modal basis
-and the science camera. The stream processes (:mod:`sim_hw.process`), the calibration and training-data code use
-this object; nothing here imports ``streams``.
+and the science camera. ``cfg.misregistration`` moves the physical DM grid and the WFS pupil images; the
+modal basis is always built on the nominal DM (it is what the loop was calibrated with). The stream processes
+(:mod:`sim_hw.process`), the calibration and training-data code use this object; nothing here imports ``streams``.
 """
 
 from __future__ import annotations
@@ -43,7 +44,8 @@ class SimBench:
         n, d = cfg.wfs.n_pupil, cfg.telescope.diameter_m
         self.pupil = make_pupil(cfg.telescope.pupil, n, d)
         self.mask = self.pupil >= 0.5
-        self.dm = DeformableMirror(cfg.dm, n, d)
+        mis = cfg.misregistration
+        self.dm = DeformableMirror(cfg.dm, n, d, shift_act=mis.dm_shift_act, rotation_deg=mis.dm_rotation_deg)
         # Independent streams for the screens and the camera noise, both from the one seed.
         ss = np.random.SeedSequence(seed)
         screen_seq, self._noise_seq = ss.spawn(2)
@@ -82,7 +84,8 @@ class SimBench:
         """The pyramid sensor (built once per kind), with the config's photons per frame."""
         key = bool(modulated)
         if key not in self._wfs:
-            self._wfs[key] = PyramidSensor(self.pupil, self.cfg.wfs, modulated=key, photons=self.photons_per_frame())
+            self._wfs[key] = PyramidSensor(self.pupil, self.cfg.wfs, modulated=key, photons=self.photons_per_frame(),
+                                           pupil_shift_px=self.cfg.misregistration.wfs_pupil_shift_px)
         return self._wfs[key]
 
     def reference_frame(self, modulated: bool) -> np.ndarray:

@@ -26,7 +26,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("rtc.cli.train", "generate training data, train the CNN reconstructor, export it"),
     "export": ("rtc.cli.export", "export a trained checkpoint to ONNX FP32 and FP16 with validation"),
     "calibrate": ("rtc.cli.calibrate", "push-pull interaction matrix and linear control matrix"),
-    "eval": ("rtc.cli.eval", "open-loop evaluations (dynamic-range)"),
+    "eval": ("rtc.cli.eval", "science evaluations: dynamic range, closed loop vs magnitude, error budget, noise, robustness"),
     "demo": ("rtc.cli.demo", "closed loop on the simulated bench: CNN+unmod., linear+modulated, linear+unmod."),
     "view": ("rtc.cli.view", "watch streams live (WFS frame, DM map, modes, latency), or --snapshot PNG"),
     "record": ("rtc.cli.record", "record streams to disk; 'rtc record info DIR' summarises a session"),

@@ -1,5 +1,7 @@
 """``rtc eval dynamic-range``: open-loop relative error vs input rms for CNN and linear reconstructors.
 
+(Also ``closed-loop``, ``budget``, ``noise`` and ``robustness``: see ``rtc eval --help``.)
+
 Where it sits: CLI over :mod:`rtc.offline.evaluate`. Cases: unmodulated pyramid + CNN (``--model``), unmodulated +
 linear (``--linear-unmod``), modulated + linear (``--linear-mod``). The defaults are the shipped small-config
 models in ``engines/models/``; a missing linear file is calibrated on the fly on the simulator (seconds for the
@@ -110,7 +112,75 @@ def _build_parser() -> argparse.ArgumentParser:
     n.add_argument("--noise-draws", type=int, default=8)
     n.add_argument("--out", default="noise")
     n.add_argument("--quiet", action="store_true")
+    r = sub.add_parser("robustness", help="Strehl under DM misregistration, WFS pupil shift and NCPA, per system",
+                       description="Closed loop at one magnitude with one perturbation at a time: DM grid shift "
+                       "(actuator pitches) and rotation (degrees), WFS pupil shift on the detector (pixels), and a "
+                       "static science-path NCPA (nm rms) compensated by the controller's zeropoint; reconstructors, "
+                       "basis and M2C stay nominal. Resumable: runs already in OUT/runs are kept.")
+    r.add_argument("--sim", default="small")
+    r.add_argument("--systems", default="cnn-unmod,linear-mod,linear-unmod")
+    r.add_argument("--magnitude", type=float, default=8.0)
+    r.add_argument("--seeds", type=int, nargs="+", default=[1])
+    r.add_argument("--gains", type=float, nargs="+", default=[],
+                   help="gains tried per case, best kept (default: the best gain of `rtc eval closed-loop` at this "
+                   "magnitude, see the README)")
+    r.add_argument("--dm-shifts", type=float, nargs="*", default=[0.0, 0.1, 0.2, 0.3, 0.5],
+                   help="DM shifts along x, actuator pitches (default 0 0.1 0.2 0.3 0.5; none: skip)")
+    r.add_argument("--rotations", type=float, nargs="*", default=[0.0, 1.0, 2.0, 4.0],
+                   help="DM rotations, degrees (default 0 1 2 4)")
+    r.add_argument("--wfs-shifts", type=float, nargs="*", default=[0.0, 0.25, 0.5],
+                   help="WFS pupil shifts along x, detector pixels (default 0 0.25 0.5)")
+    r.add_argument("--ncpa", type=float, nargs="*", default=[0.0, 25.0, 50.0, 100.0],
+                   help="NCPA rms, nm (default 0 25 50 100)")
+    r.add_argument("--ncpa-index", type=float, default=3.0, help="NCPA PSD power-law index (default 3)")
+    r.add_argument("--frames", type=int, default=2000)
+    r.add_argument("--settle", type=int, default=500)
+    r.add_argument("--models", default="")
+    r.add_argument("--workers", type=int, default=2)
+    r.add_argument("--out", default="robustness", help="run folder (default ./robustness)")
+    r.add_argument("--json", help="table as JSON (default OUT/robustness.json)")
+    r.add_argument("--png", help="figure (default OUT/robustness.png)")
+    r.add_argument("--quiet", action="store_true")
     return p
+
+
+def _robustness(args: argparse.Namespace) -> int:
+    from rtc.offline.robustness import RobustnessConfig, plot, sweep, table
+
+    cfg = RobustnessConfig(sim=args.sim, systems=tuple(s for s in args.systems.split(",") if s),
+                           magnitude=args.magnitude, seeds=tuple(args.seeds), gains=tuple(args.gains),
+                           dm_shift=tuple(args.dm_shifts), dm_rotation=tuple(args.rotations),
+                           wfs_shift=tuple(args.wfs_shifts), ncpa=tuple(args.ncpa), ncpa_index=args.ncpa_index,
+                           frames=args.frames, settle=args.settle, models_dir=args.models)
+    problems = cfg.problems() + (["--workers >= 1"] if args.workers < 1 else [])
+    if problems:
+        print(f"rtc eval robustness: {'; '.join(problems)}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    try:
+        rows = sweep(cfg, out, workers=args.workers, progress=not args.quiet)
+    except (RtcError, OSError, ValueError) as exc:
+        print(f"rtc eval robustness: {exc}", file=sys.stderr)
+        return 1
+    jpath = Path(args.json) if args.json else out / "robustness.json"
+    jpath.parent.mkdir(parents=True, exist_ok=True)
+    jpath.write_text(json.dumps(rows, indent=1))
+    r0 = rows[0]["r0_m"] if rows else float("nan")
+    seeds = f"seed{'s' if len(args.seeds) > 1 else ''} {', '.join(map(str, args.seeds))}"
+    gains = (f"gain: best of {', '.join(f'{g:g}' for g in args.gains)} per case" if args.gains
+             else "gain: per system, the best of the closed-loop sweep at this magnitude")
+    title = (f"Robustness, {args.sim} config, magnitude {args.magnitude:g}, r0 {r0:g} m at 500 nm, {seeds}, "
+             f"{args.frames} frames ({args.settle} settling), lockstep 2 kHz\n{gains}")
+    png = Path(args.png) if args.png else out / "robustness.png"
+    try:
+        plot(rows, png, title)
+        figure = f" and {png}"
+    except ImportError:
+        figure = " (no PNG: matplotlib not installed)"
+    print(title)
+    print(table(rows))
+    print(f"wrote {jpath}{figure}")
+    return 0
 
 
 def _noise(args: argparse.Namespace) -> int:
@@ -315,6 +385,8 @@ def main(argv: list[str] | None = None) -> int:
         return _budget(args)
     if args.what == "noise":
         return _noise(args)
+    if args.what == "robustness":
+        return _robustness(args)
     return 2
 
 

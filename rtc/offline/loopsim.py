@@ -5,7 +5,9 @@ by :class:`sim_hw.timeline.Timeline` (sub-steps and the configured loop delay, 1
 into modal coefficients by ``reconstruct`` (an engine with the daemon's preprocessing, or an oracle that
 projects the true residual), filtered by the daemon's :class:`rtc.daemon.controller.ModalController` and sent
 to the DM through the bench's M2C. With ``record`` the per-frame modal coefficients of the true residual, the
-open-loop turbulence and the measurement are kept for the transfer functions.
+open-loop turbulence and the measurement are kept for the transfer functions. ``science_opd_nm`` is a static
+aberration of the science path only (NCPA: the WFS never sees it) and ``zeropoint`` the controller's modal offset
+that compensates it (the loop drives the measurement to it).
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ class LoopResult:
     strehl_short: list[float] = field(default_factory=list)
     strehl_long: float = 0.0
     resid_rms_nm: list[float] = field(default_factory=list)
+    """Piston-removed residual rms on the science path (WFS path + ``science_opd_nm``) per frame after settling."""
     open_loop_rms_nm: list[float] = field(default_factory=list)
     diverged: bool = False
     inband_rms_nm: list[float] = field(default_factory=list)
@@ -75,8 +78,13 @@ def oracle_reconstructor(bench: Any, n_modes: int) -> Reconstructor:
 
 def simulate(bench: Any, modulated: bool, reconstruct: Reconstructor, n_modes: int, *, gain: float,
              leak: float = 0.01, gain_factors: np.ndarray | None = None, frames: int = 2000, settle: int = 500,
-             record: bool = False, strehl_every: int = 10) -> LoopResult:
-    """Run the loop for ``frames`` frames; Strehl and statistics over the frames after ``settle``."""
+             record: bool = False, strehl_every: int = 10, zeropoint: np.ndarray | None = None,
+             science_opd_nm: np.ndarray | None = None) -> LoopResult:
+    """Run the loop for ``frames`` frames; Strehl and statistics over the frames after ``settle``.
+
+    ``zeropoint`` (nm per mode) is the controller's target for the measurement; ``science_opd_nm`` ((N, N) nm) is
+    added to the residual on the science camera only. Both None: the plain loop.
+    """
     from rtc.daemon.controller import ModalController
     from sim_hw.science import residual_rms_nm
     from sim_hw.timeline import Timeline
@@ -84,6 +92,9 @@ def simulate(bench: Any, modulated: bool, reconstruct: Reconstructor, n_modes: i
     ctrl = ModalController(n_modes, gain=gain, leak=leak, limit=DIVERGED_NM)
     if gain_factors is not None:
         ctrl.set("gain_factors", np.asarray(gain_factors, np.float32))
+    if zeropoint is not None:
+        ctrl.set("zeropoint", np.asarray(zeropoint, np.float32))
+    ncpa = None if science_opd_nm is None else np.asarray(science_opd_nm, np.float32) * bench.mask
     ctrl.loop_on()
     m2c = np.asarray(bench.modes.m2c, np.float32)[:, :n_modes]
     n_act = bench.dm.n_act
@@ -106,10 +117,16 @@ def simulate(bench: Any, modulated: bool, reconstruct: Reconstructor, n_modes: i
             break
         if k < settle:
             continue
-        _, s = sci.accumulate(f.residual_opd_nm, with_strehl=k % strehl_every == 0)
-        out.resid_rms_nm.append(f.residual_rms_nm)
+        if ncpa is None:
+            _, s = sci.accumulate(f.residual_opd_nm, with_strehl=k % strehl_every == 0)
+            out.resid_rms_nm.append(f.residual_rms_nm)
+        else:
+            science = f.residual_opd_nm + ncpa
+            _, s = sci.accumulate(science, with_strehl=k % strehl_every == 0)
+            out.resid_rms_nm.append(residual_rms_nm(science, bench.mask))
         if record or k % strehl_every == 0:
-            ol = bench.atmosphere.opd_nm(f.t_center_s) * bench.mask
+            atm = bench.atmosphere
+            ol = atm.opd_nm(f.t_center_s) * bench.mask if atm is not None else np.zeros_like(f.residual_opd_nm)
             ol_rms = residual_rms_nm(ol, bench.mask)
             if k % strehl_every == 0:
                 out.strehl_short.append(s)

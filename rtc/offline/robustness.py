@@ -1,0 +1,308 @@
+"""Closed-loop robustness: DM misregistration, WFS pupil shift and non-common-path aberrations, per system.
+
+Where it sits: behind ``rtc eval robustness`` (:mod:`rtc.cli.eval`), on the lockstep loop of
+:func:`rtc.offline.loopsim.simulate` with the systems of :mod:`rtc.offline.closed_loop`. One perturbation at a
+time, the others nominal; the reconstructors, the modal basis and the M2C stay the calibrated (nominal) ones:
+
+- ``dm_shift``: the DM actuator grid shifted along x by ``value`` actuator pitches (``misregistration.dm_shift_act``);
+- ``dm_rotation``: the grid rotated about the pupil centre by ``value`` degrees (``misregistration.dm_rotation_deg``);
+- ``wfs_shift``: the four pupil images shifted along x on the WFS detector by ``value`` detector pixels;
+- ``ncpa``: a static power-law aberration (tip-tilt free) of ``value`` nm rms on the science path only (seeded),
+  compensated as real systems do: the controller's zeropoint is minus its projection on the controlled modes, so
+  the loop converges to a WFS-path residual that cancels it on the science path; how well a reconstructor reaches
+  that working point (the pyramid's optical gain) decides the Strehl. Its out-of-band part, which no DM command
+  removes, is reported as ``ncpa_oob_nm``; ``offset_reached`` is the mean WFS-path residual projected on the
+  offset (1: reached; above 1: overshoot, as when the sensor's optical gain is below 1) and ``offset_error_nm``
+  its distance from the offset.
+
+Runs are one JSON each under ``out/runs/`` (resumable); with several gains the best long exposure per case wins.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rtc.offline.closed_loop import SYSTEMS
+from rtc.offline.progress import Progress
+
+__all__ = ["KINDS", "BEST_GAINS", "RobustnessConfig", "RunSpec", "run_one", "sweep", "choose", "table", "plot"]
+
+KINDS = {"dm_shift": ("pitch", "DM shift along x (actuator pitch)"), "dm_rotation": ("deg", "DM rotation (deg)"),
+         "wfs_shift": ("px", "WFS pupil shift along x (detector px)"), "ncpa": ("nm", "NCPA (nm rms)")}
+"""kind -> (unit, axis label)."""
+
+BEST_GAINS = {"small": {4.0: (0.9, 0.9, 0.3), 8.0: (0.7, 0.7, 0.3), 11.0: (0.3, 0.3, 0.3), 12.0: (0.2, 0.2, 0.15),
+                        13.0: (0.15, 0.15, 0.15)}}
+"""sim -> magnitude -> best gains (cnn-unmod, linear-mod, linear-unmod) of ``rtc eval closed-loop`` (README)."""
+
+NCPA_SEED = 0x4E435041
+"""Mixed with the run seed so the NCPA map differs from the turbulence."""
+
+
+@dataclass(frozen=True)
+class RobustnessConfig:
+    """What ``rtc eval robustness`` runs (empty ``gains``: :data:`BEST_GAINS`)."""
+
+    sim: str = "small"
+    systems: tuple[str, ...] = tuple(SYSTEMS)
+    magnitude: float = 8.0
+    seeds: tuple[int, ...] = (1,)
+    gains: tuple[float, ...] = ()
+    dm_shift: tuple[float, ...] = (0.0, 0.1, 0.2, 0.3, 0.5)
+    dm_rotation: tuple[float, ...] = (0.0, 1.0, 2.0, 4.0)
+    wfs_shift: tuple[float, ...] = (0.0, 0.25, 0.5)
+    ncpa: tuple[float, ...] = (0.0, 25.0, 50.0, 100.0)
+    ncpa_index: float = 3.0
+    """PSD power-law index of the NCPA map (PSD ~ k^-index)."""
+    leak: float = 0.01
+    frames: int = 2000
+    settle: int = 500
+    models_dir: str = ""
+
+    def problems(self) -> list[str]:
+        """What is wrong with this config, in words (empty: it can run)."""
+        out = []
+        bad = [s for s in self.systems if s not in SYSTEMS]
+        if bad or not self.systems:
+            out.append(f"systems must be from {', '.join(SYSTEMS)} (got {', '.join(self.systems) or 'none'})")
+        if not 0 <= self.settle < self.frames:
+            out.append("need 0 <= settle < frames")
+        for kind, lo, hi in (("dm_shift", -2, 2), ("dm_rotation", -45, 45), ("wfs_shift", -2, 2), ("ncpa", 0, 1e4)):
+            if any(not lo <= v <= hi for v in getattr(self, kind)):
+                out.append(f"{kind} values must lie in [{lo:g}, {hi:g}] {KINDS[kind][0]}")
+        if any(g <= 0 for g in self.gains):
+            out.append("gains must be > 0")
+        if not out:
+            try:
+                for s in self.systems:
+                    self.gains_for(s)
+            except ValueError as exc:
+                out.append(str(exc))
+        return out
+
+    def gains_for(self, system: str) -> tuple[float, ...]:
+        if self.gains:
+            return self.gains
+        table = BEST_GAINS.get(Path(self.sim).stem, {})
+        if self.magnitude not in table:
+            raise ValueError(f"no best gain known for sim {self.sim!r} at magnitude {self.magnitude:g} "
+                             f"(known: {sorted(table) or 'none'}); give --gains")
+        return (table[self.magnitude][list(SYSTEMS).index(system)],)
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    system: str
+    kind: str
+    value: float
+    seed: int
+    gain: float
+
+    @property
+    def key(self) -> str:
+        return f"{self.system}_{self.kind}{self.value:g}_s{self.seed}_g{self.gain:g}"
+
+
+def _run_kind(kind: str, value: float) -> tuple[str, float]:
+    """Every zero perturbation is the same nominal run."""
+    return ("nominal", 0.0) if value == 0 else (kind, float(value))
+
+
+def _specs(cfg: RobustnessConfig) -> list[RunSpec]:
+    out = {}
+    for system in cfg.systems:
+        for kind in KINDS:
+            for value in getattr(cfg, kind):
+                for seed in cfg.seeds:
+                    for gain in cfg.gains_for(system):
+                        spec = RunSpec(system, *_run_kind(kind, value), seed, gain)
+                        out[spec.key] = spec
+    return list(out.values())
+
+
+def ncpa_map(bench: Any, rms_nm: float, index: float, seed: int) -> np.ndarray:
+    """The static science-path aberration of a run: a power-law map with piston and tip-tilt removed (a science
+    tilt is a pointing offset, not an aberration), ``rms_nm`` over the pupil, zero outside it."""
+    from sim_hw.screens import power_law_opd
+
+    m = bench.mask
+    opd = power_law_opd(np.random.default_rng([seed, NCPA_SEED]), bench.n, index, 1.0, mask=m)
+    y, x = np.indices(m.shape)
+    a = np.stack([np.ones(m.sum()), x[m], y[m]], axis=1)
+    v = opd[m] - a @ np.linalg.lstsq(a, opd[m].astype(np.float64), rcond=None)[0]
+    out = np.zeros_like(opd)
+    out[m] = v * (rms_nm / max(float(np.sqrt(np.mean(v**2))), 1e-30))
+    return out
+
+
+def run_one(spec: RunSpec, cfg: RobustnessConfig) -> dict[str, Any]:
+    """One closed-loop run of one perturbation."""
+    from rtc.offline.closed_loop import load_system
+    from rtc.offline.loopsim import engine_reconstructor, simulate
+    from sim_hw import build_bench, load_sim_config
+
+    over: dict[str, Any] = {"photons": {"magnitude": cfg.magnitude}}
+    mis = {"dm_shift": {"dm_shift_act": [spec.value, 0.0]}, "dm_rotation": {"dm_rotation_deg": spec.value},
+           "wfs_shift": {"wfs_pupil_shift_px": [spec.value, 0.0]}}.get(spec.kind)
+    if mis:
+        over["misregistration"] = mis
+    bench = build_bench(load_sim_config(cfg.sim, over), spec.seed)
+    engine = load_system(spec.system, cfg.sim, cfg.models_dir)
+    n = engine.n_modes
+    zp = ncpa = None
+    extra = {}
+    if spec.kind == "ncpa":
+        ncpa = ncpa_map(bench, spec.value, cfg.ncpa_index, spec.seed)
+        coeffs = bench.modes.project(ncpa)[:n]
+        zp = -coeffs      # the WFS-path residual the loop must hold so that the DM cancels the NCPA
+        inband = float(np.linalg.norm(coeffs))
+        extra = {"ncpa_inband_nm": round(inband, 2), "ncpa_oob_nm": round(float(np.sqrt(max(
+            spec.value**2 - inband**2, 0.0))), 2)}
+    res = simulate(bench, SYSTEMS[spec.system][1], engine_reconstructor(engine), n, gain=spec.gain, leak=cfg.leak,
+                   frames=cfg.frames, settle=cfg.settle, zeropoint=zp, science_opd_nm=ncpa, record=True)
+    s = res.summary()
+    kept = res.resid_modes[:len(res.resid_rms_nm)]
+    # mean WFS-path modal residual: what the offset moved it by, once the nominal run's mean is taken off
+    extra["wfs_mean_modes"] = [round(float(v), 3) for v in (kept.mean(axis=0) if len(kept) else np.zeros(n))]
+    if zp is not None:
+        extra["zeropoint"] = [round(float(v), 3) for v in zp]
+    return {**asdict(spec), "key": spec.key, "magnitude": cfg.magnitude, "r0_m": bench.cfg.atmosphere.r0_m,
+            "strehl_long": s["strehl_long"], "strehl_short": s["strehl_short_median"],
+            "residual_nm": s["resid_rms_nm_median"], "open_loop_nm": s["open_loop_rms_nm_median"],
+            "diverged": s["diverged"], "closes": s["closes"], "frames": cfg.frames, "settle": cfg.settle, **extra}
+
+
+def _worker(args: tuple[RunSpec, RobustnessConfig, str]) -> str:
+    spec, cfg, out = args
+    path = Path(out) / "runs" / f"{spec.key}.json"
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(run_one(spec, cfg)))
+    tmp.replace(path)   # a killed run leaves no half-written record for the resume to trust
+    return spec.key
+
+
+def sweep(cfg: RobustnessConfig, out: str | Path, *, workers: int = 2, progress: bool = True) -> list[dict]:
+    """Run every missing case of ``cfg``; returns one record per (system, kind, value, seed), best gain chosen."""
+    out = Path(out)
+    (out / "runs").mkdir(parents=True, exist_ok=True)
+    (out / "robustness_config.json").write_text(json.dumps(asdict(cfg), indent=1))
+    specs = _specs(cfg)
+    todo = [(s, cfg, str(out)) for s in specs if not (out / "runs" / f"{s.key}.json").exists()]
+    bar = Progress(len(specs), "robustness", "runs", enabled=progress)
+    bar.update(len(specs) - len(todo))
+    if workers > 1 and len(todo) > 1:
+        with mp.get_context("spawn").Pool(workers) as pool:
+            for _ in pool.imap_unordered(_worker, todo):
+                bar.update(1)
+    else:
+        for job in todo:
+            _worker(job)
+            bar.update(1)
+    bar.close()
+    runs = {s.key: json.loads((out / "runs" / f"{s.key}.json").read_text()) for s in specs}
+    return choose(cfg, runs)
+
+
+def choose(cfg: RobustnessConfig, runs: dict[str, dict]) -> list[dict]:
+    """One record per (system, kind, value, seed): the gain with the best long exposure (zero values share the
+    nominal run, listed under every kind)."""
+    rows = []
+    for system in cfg.systems:
+        for kind, (unit, _) in KINDS.items():
+            for value in getattr(cfg, kind):
+                for seed in cfg.seeds:
+                    cands = [runs[RunSpec(system, *_run_kind(kind, value), seed, g).key]
+                             for g in cfg.gains_for(system)]
+                    best = dict(max(cands, key=lambda r: r["strehl_long"]))
+                    if "zeropoint" in best:
+                        zp = np.array(best.pop("zeropoint"))
+                        ref = runs[RunSpec(system, "nominal", 0.0, seed, best["gain"]).key]["wfs_mean_modes"]
+                        moved = np.array(best["wfs_mean_modes"]) - np.array(ref)
+                        best["offset_reached"] = round(float(moved @ zp / (zp @ zp)), 3)
+                        best["offset_error_nm"] = round(float(np.linalg.norm(moved - zp)), 1)
+                    best.pop("wfs_mean_modes", None)
+                    rows.append({**best, "kind": kind, "value": float(value), "unit": unit})
+    return rows
+
+
+def _mean(rows: list[dict], key: str) -> float:
+    return float(np.mean([r[key] for r in rows]))
+
+
+def _groups(rows: list[dict]) -> dict[tuple, list[dict]]:
+    g: dict[tuple, list[dict]] = {}
+    for r in rows:
+        g.setdefault((r["kind"], r["value"], r["system"]), []).append(r)
+    return g
+
+
+def table(rows: list[dict]) -> str:
+    """Long-exposure Strehl and science-path residual (mean over seeds) per perturbation, one column per system."""
+    systems = list(dict.fromkeys(r["system"] for r in rows))
+    groups = _groups(rows)
+    lines = [f"{'perturbation':>24} | " + " | ".join(f"{s:>24}" for s in systems),
+             "(long-exposure Strehl, science-path residual nm; * = does not close, div = diverged)"]
+    for kind, value in dict.fromkeys((r["kind"], r["value"]) for r in rows):
+        cells = []
+        for s in systems:
+            sub = groups.get((kind, value, s))
+            if not sub:
+                cells.append(f"{'-':>24}")
+                continue
+            mark = "div" if any(r["diverged"] for r in sub) else ("*" if not all(r["closes"] for r in sub) else "")
+            res = _mean(sub, "residual_nm")
+            cells.append(f"{_mean(sub, 'strehl_long'):.3f} {res:7.1f} nm {mark:<3}".rjust(24))
+        lines.append(f"{kind + ' ' + format(value, 'g') + ' ' + KINDS[kind][0]:>24} | " + " | ".join(cells))
+    return "\n".join(lines)
+
+
+def plot(rows: list[dict], path: str | Path, title: str) -> None:
+    """PNG: long-exposure Strehl against each perturbation (one panel per kind), one line per system."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    # the colours and labels of the magnitude sweep's figure
+    colours = {"cnn-unmod": "tab:blue", "linear-mod": "tab:red", "linear-unmod": "tab:green"}
+    labels = {"cnn-unmod": "CNN + unmodulated", "linear-mod": "linear + modulated 3 λ/D",
+              "linear-unmod": "linear + unmodulated"}
+    kinds = [k for k in KINDS if any(r["kind"] == k for r in rows)]
+    systems = list(dict.fromkeys(r["system"] for r in rows))
+    groups = _groups(rows)
+    fig, axes = plt.subplots(1, len(kinds), figsize=(3.6 * len(kinds) + 2.6, 3.9), squeeze=False)
+    for ax, kind in zip(axes[0], kinds):
+        for s in systems:
+            vals = sorted({r["value"] for r in rows if r["kind"] == kind and r["system"] == s})
+            sub = [groups[(kind, v, s)] for v in vals]
+            y = np.array([_mean(g, "strehl_long") for g in sub])
+            e = np.array([np.std([r["strehl_long"] for r in g]) for g in sub])
+            bad = np.array([not all(r["closes"] for r in g) for g in sub], bool)
+            ax.errorbar(vals, y, yerr=e, color=colours.get(s, "k"), lw=1.3, marker="o", ms=4, capsize=3,
+                        label=labels.get(s, s))
+            if bad.any():
+                ax.plot(np.array(vals)[bad], y[bad], "o", mfc="white", mec=colours.get(s, "k"), ms=7,
+                        label=f"{labels.get(s, s)}: does not close")
+        ax.set_xlabel(KINDS[kind][1])
+        ax.set_ylim(0, 1)
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("long-exposure Strehl at 1.6 µm\n(mean ± std over seeds)")
+    handles, names = [], []
+    for ax in axes[0]:
+        for h, n in zip(*ax.get_legend_handles_labels()):
+            if n not in names:
+                handles.append(h)
+                names.append(n)
+    order = sorted(range(len(names)), key=lambda i: ("does not close" in names[i], i))
+    handles, names = [handles[i] for i in order], [names[i] for i in order]
+    axes[0][-1].legend(handles, names, fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
