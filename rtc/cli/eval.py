@@ -133,6 +133,14 @@ def _build_parser() -> argparse.ArgumentParser:
     r.add_argument("--ncpa", type=float, nargs="*", default=[0.0, 25.0, 50.0, 100.0],
                    help="NCPA rms, nm (default 0 25 50 100)")
     r.add_argument("--ncpa-index", type=float, default=3.0, help="NCPA PSD power-law index (default 3)")
+    r.add_argument("--og-compensation", action="store_true",
+                   help="also run each NCPA case with its zeropoint scaled by the modal optical gains measured "
+                   "(push-pull probes around closed-loop residuals) at that system's working point")
+    r.add_argument("--og-iterations", type=int, default=2, help="optical-gain estimates: the first at the nominal "
+                   "working point, each next at the one the scaled zeropoint reaches (default 2)")
+    r.add_argument("--og-eps", type=float, default=10.0, help="push-pull probe amplitude, nm (default 10)")
+    r.add_argument("--og-maps", type=int, default=8, help="residual maps averaged per estimate (default 8)")
+    r.add_argument("--og-noisy", action="store_true", help="probe with noisy camera frames (default noiseless)")
     r.add_argument("--frames", type=int, default=2000)
     r.add_argument("--settle", type=int, default=500)
     r.add_argument("--models", default="")
@@ -151,6 +159,8 @@ def _robustness(args: argparse.Namespace) -> int:
                            magnitude=args.magnitude, seeds=tuple(args.seeds), gains=tuple(args.gains),
                            dm_shift=tuple(args.dm_shifts), dm_rotation=tuple(args.rotations),
                            wfs_shift=tuple(args.wfs_shifts), ncpa=tuple(args.ncpa), ncpa_index=args.ncpa_index,
+                           og_compensation=args.og_compensation, og_iterations=args.og_iterations,
+                           og_eps_nm=args.og_eps, og_maps=args.og_maps, og_noisy=args.og_noisy,
                            frames=args.frames, settle=args.settle, models_dir=args.models)
     problems = cfg.problems() + (["--workers >= 1"] if args.workers < 1 else [])
     if problems:
@@ -170,7 +180,10 @@ def _robustness(args: argparse.Namespace) -> int:
     gains = (f"gain: best of {', '.join(f'{g:g}' for g in args.gains)} per case" if args.gains
              else "gain: per system, the best of the closed-loop sweep at this magnitude")
     title = (f"Robustness, {args.sim} config, magnitude {args.magnitude:g}, r0 {r0:g} m at 500 nm, {seeds}, "
-             f"{args.frames} frames ({args.settle} settling), lockstep 2 kHz\n{gains}")
+             f"{args.frames} frames ({args.settle} settling), lockstep 2 kHz\n{gains}"
+             + (f"\ndashed: NCPA zeropoint × modal optical gain ({args.og_iterations} estimate(s), ±{args.og_eps:g} "
+                f"nm push-pull, {args.og_maps} maps, {'noisy' if args.og_noisy else 'noiseless'} frames)"
+                if args.og_compensation else ""))
     png = Path(args.png) if args.png else out / "robustness.png"
     try:
         plot(rows, png, title)

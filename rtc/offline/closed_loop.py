@@ -22,7 +22,6 @@ interrupted sweep resumes where it stopped; ``summarise`` picks the best gain pe
 from __future__ import annotations
 
 import json
-import multiprocessing as mp
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -30,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from conftree import bounds
-from rtc.offline.progress import Progress
+from rtc.offline.runs import run_missing
 
 __all__ = ["SYSTEMS", "SweepConfig", "RunSpec", "run_one", "sweep", "summarise", "table", "plot"]
 
@@ -125,33 +124,14 @@ def run_one(spec: RunSpec, cfg: SweepConfig) -> dict[str, Any]:
     return {**asdict(spec), "key": spec.key, **res.summary(), "frames": cfg.frames, "settle": cfg.settle}
 
 
-def _worker(args: tuple[RunSpec, SweepConfig, str]) -> str:
-    spec, cfg, out = args
-    path = Path(out) / "runs" / f"{spec.key}.json"
-    path.write_text(json.dumps(run_one(spec, cfg)))
-    return spec.key
-
-
 def sweep(cfg: SweepConfig, out: str | Path, *, workers: int = 2, progress: bool = True) -> list[dict]:
     """Run every missing point of ``cfg`` (``workers`` processes); returns all run records."""
     out = Path(out)
-    (out / "runs").mkdir(parents=True, exist_ok=True)
+    out.mkdir(parents=True, exist_ok=True)
     (out / "sweep_config.json").write_text(json.dumps(asdict(cfg), indent=1))
     specs = _specs(cfg)
-    todo = [s for s in specs if not (out / "runs" / f"{s.key}.json").exists()]
-    bar = Progress(len(specs), "closed-loop sweep", "runs", enabled=progress)
-    bar.update(len(specs) - len(todo))
-    jobs = [(s, cfg, str(out)) for s in todo]
-    if workers > 1 and len(jobs) > 1:
-        with mp.get_context("spawn").Pool(workers) as pool:
-            for _ in pool.imap_unordered(_worker, jobs):
-                bar.update(1)
-    else:
-        for job in jobs:
-            _worker(job)
-            bar.update(1)
-    bar.close()
-    return [json.loads((out / "runs" / f"{s.key}.json").read_text()) for s in specs]
+    runs = run_missing(specs, run_one, cfg, out, "closed-loop sweep", workers=workers, progress=progress)
+    return [runs[s.key] for s in specs]
 
 
 def summarise(runs: list[dict]) -> list[dict]:

@@ -13,7 +13,10 @@ time, the others nominal; the reconstructors, the modal basis and the M2C stay t
   that working point (the pyramid's optical gain) decides the Strehl. Its out-of-band part, which no DM command
   removes, is reported as ``ncpa_oob_nm``; ``offset_reached`` is the mean WFS-path residual projected on the
   offset (1: reached; above 1: overshoot, as when the sensor's optical gain is below 1) and ``offset_error_nm``
-  its distance from the offset.
+  its distance from the offset. With ``og_compensation`` every NCPA case also runs with the zeropoint scaled by
+  the modal optical gains measured at that system's working point (:mod:`rtc.offline.optical_gain`:
+  ``zeropoint_i = g_i offset_i``, g first at the nominal working point, then re-measured at the one the scaled
+  zeropoint reaches, ``og_iterations`` estimates in all); those rows carry ``og_compensation: true`` and the gains.
 
 Runs are one JSON each under ``out/runs/`` (resumable); with several gains the best long exposure per case wins.
 """
@@ -21,7 +24,6 @@ Runs are one JSON each under ``out/runs/`` (resumable); with several gains the b
 from __future__ import annotations
 
 import json
-import multiprocessing as mp
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -29,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from rtc.offline.closed_loop import SYSTEMS
-from rtc.offline.progress import Progress
+from rtc.offline.runs import run_missing
 
 __all__ = ["KINDS", "BEST_GAINS", "RobustnessConfig", "RunSpec", "run_one", "sweep", "choose", "table", "plot"]
 
@@ -61,6 +63,12 @@ class RobustnessConfig:
     ncpa_index: float = 3.0
     """PSD power-law index of the NCPA map (PSD ~ k^-index)."""
     leak: float = 0.01
+    og_compensation: bool = False
+    """Also run every NCPA case with the zeropoint scaled by the measured optical gains."""
+    og_iterations: int = 2
+    og_eps_nm: float = 10.0
+    og_maps: int = 8
+    og_noisy: bool = False
     frames: int = 2000
     settle: int = 500
     models_dir: str = ""
@@ -78,6 +86,8 @@ class RobustnessConfig:
                 out.append(f"{kind} values must lie in [{lo:g}, {hi:g}] {KINDS[kind][0]}")
         if any(g <= 0 for g in self.gains):
             out.append("gains must be > 0")
+        if self.og_iterations < 1 or self.og_maps < 1 or not 0 < self.og_eps_nm <= 100:
+            out.append("need og_iterations >= 1, og_maps >= 1 and 0 < og_eps_nm <= 100 nm")
         if not out:
             try:
                 for s in self.systems:
@@ -103,10 +113,12 @@ class RunSpec:
     value: float
     seed: int
     gain: float
+    og: bool = False
+    """NCPA zeropoint scaled by the measured optical gains."""
 
     @property
     def key(self) -> str:
-        return f"{self.system}_{self.kind}{self.value:g}_s{self.seed}_g{self.gain:g}"
+        return f"{self.system}_{self.kind}{self.value:g}_s{self.seed}_g{self.gain:g}" + ("_og" if self.og else "")
 
 
 def _run_kind(kind: str, value: float) -> tuple[str, float]:
@@ -121,9 +133,14 @@ def _specs(cfg: RobustnessConfig) -> list[RunSpec]:
             for value in getattr(cfg, kind):
                 for seed in cfg.seeds:
                     for gain in cfg.gains_for(system):
-                        spec = RunSpec(system, *_run_kind(kind, value), seed, gain)
-                        out[spec.key] = spec
+                        for og in _og_variants(cfg, kind):
+                            spec = RunSpec(system, *_run_kind(kind, value), seed, gain, og and value != 0)
+                            out[spec.key] = spec
     return list(out.values())
+
+
+def _og_variants(cfg: RobustnessConfig, kind: str) -> tuple[bool, ...]:
+    return (False, True) if cfg.og_compensation and kind == "ncpa" else (False,)
 
 
 def ncpa_map(bench: Any, rms_nm: float, index: float, seed: int) -> np.ndarray:
@@ -155,58 +172,59 @@ def run_one(spec: RunSpec, cfg: RobustnessConfig) -> dict[str, Any]:
     bench = build_bench(load_sim_config(cfg.sim, over), spec.seed)
     engine = load_system(spec.system, cfg.sim, cfg.models_dir)
     n = engine.n_modes
+    modulated, reconstruct = SYSTEMS[spec.system][1], engine_reconstructor(engine)
     zp = ncpa = None
-    extra = {}
+    extra: dict[str, Any] = {}
     if spec.kind == "ncpa":
         ncpa = ncpa_map(bench, spec.value, cfg.ncpa_index, spec.seed)
         coeffs = bench.modes.project(ncpa)[:n]
         zp = -coeffs      # the WFS-path residual the loop must hold so that the DM cancels the NCPA
         inband = float(np.linalg.norm(coeffs))
         extra = {"ncpa_inband_nm": round(inband, 2), "ncpa_oob_nm": round(float(np.sqrt(max(
-            spec.value**2 - inband**2, 0.0))), 2)}
-    res = simulate(bench, SYSTEMS[spec.system][1], engine_reconstructor(engine), n, gain=spec.gain, leak=cfg.leak,
-                   frames=cfg.frames, settle=cfg.settle, zeropoint=zp, science_opd_nm=ncpa, record=True)
+            spec.value**2 - inband**2, 0.0))), 2), "offset": [round(float(v), 3) for v in zp]}
+        if spec.og:
+            zp, og = og_zeropoint(bench, modulated, reconstruct, n, zp, spec, cfg)
+            extra |= og
+    res = simulate(bench, modulated, reconstruct, n, gain=spec.gain, leak=cfg.leak, frames=cfg.frames,
+                   settle=cfg.settle, zeropoint=zp, science_opd_nm=ncpa, record=True)
     s = res.summary()
     kept = res.resid_modes[:len(res.resid_rms_nm)]
     # mean WFS-path modal residual: what the offset moved it by, once the nominal run's mean is taken off
     extra["wfs_mean_modes"] = [round(float(v), 3) for v in (kept.mean(axis=0) if len(kept) else np.zeros(n))]
-    if zp is not None:
-        extra["zeropoint"] = [round(float(v), 3) for v in zp]
     return {**asdict(spec), "key": spec.key, "magnitude": cfg.magnitude, "r0_m": bench.cfg.atmosphere.r0_m,
             "strehl_long": s["strehl_long"], "strehl_short": s["strehl_short_median"],
             "residual_nm": s["resid_rms_nm_median"], "open_loop_nm": s["open_loop_rms_nm_median"],
             "diverged": s["diverged"], "closes": s["closes"], "frames": cfg.frames, "settle": cfg.settle, **extra}
 
 
-def _worker(args: tuple[RunSpec, RobustnessConfig, str]) -> str:
-    spec, cfg, out = args
-    path = Path(out) / "runs" / f"{spec.key}.json"
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(run_one(spec, cfg)))
-    tmp.replace(path)   # a killed run leaves no half-written record for the resume to trust
-    return spec.key
+def og_zeropoint(bench: Any, modulated: bool, reconstruct: Any, n: int, offset: np.ndarray, spec: RunSpec,
+                 cfg: RobustnessConfig) -> tuple[np.ndarray, dict[str, Any]]:
+    """The zeropoint ``g offset`` with g measured at the working point it reaches (``cfg.og_iterations``
+    estimates: the first at the nominal working point, each next one with the previous scaled zeropoint), and
+    what to record. A loop that diverges before giving a map keeps the last zeropoint (the plain one at first)."""
+    from rtc.offline.optical_gain import estimate, working_point_maps
+
+    zp, og, history = None, None, []
+    rng = np.random.default_rng([spec.seed, NCPA_SEED, 1])
+    for _ in range(cfg.og_iterations):
+        maps = working_point_maps(bench, modulated, reconstruct, n, gain=spec.gain, leak=cfg.leak, zeropoint=zp,
+                                  n_maps=cfg.og_maps)
+        if not len(maps) or not np.all(np.isfinite(maps)):
+            break
+        og = estimate(bench, modulated, reconstruct, n, maps, eps_nm=cfg.og_eps_nm, noisy=cfg.og_noisy, rng=rng)
+        zp = (og.clipped() * offset).astype(np.float32)
+        history.append(round(float(np.mean(og.gains)), 4))
+    if og is None:
+        return offset, {"og_failed": True, "og_history": history}
+    return zp, {**og.summary(), "og_history": history, "og_gains": [round(float(g), 3) for g in og.gains]}
 
 
 def sweep(cfg: RobustnessConfig, out: str | Path, *, workers: int = 2, progress: bool = True) -> list[dict]:
     """Run every missing case of ``cfg``; returns one record per (system, kind, value, seed), best gain chosen."""
     out = Path(out)
-    (out / "runs").mkdir(parents=True, exist_ok=True)
+    out.mkdir(parents=True, exist_ok=True)
     (out / "robustness_config.json").write_text(json.dumps(asdict(cfg), indent=1))
-    specs = _specs(cfg)
-    todo = [(s, cfg, str(out)) for s in specs if not (out / "runs" / f"{s.key}.json").exists()]
-    bar = Progress(len(specs), "robustness", "runs", enabled=progress)
-    bar.update(len(specs) - len(todo))
-    if workers > 1 and len(todo) > 1:
-        with mp.get_context("spawn").Pool(workers) as pool:
-            for _ in pool.imap_unordered(_worker, todo):
-                bar.update(1)
-    else:
-        for job in todo:
-            _worker(job)
-            bar.update(1)
-    bar.close()
-    runs = {s.key: json.loads((out / "runs" / f"{s.key}.json").read_text()) for s in specs}
-    return choose(cfg, runs)
+    return choose(cfg, run_missing(_specs(cfg), run_one, cfg, out, "robustness", workers=workers, progress=progress))
 
 
 def choose(cfg: RobustnessConfig, runs: dict[str, dict]) -> list[dict]:
@@ -217,18 +235,28 @@ def choose(cfg: RobustnessConfig, runs: dict[str, dict]) -> list[dict]:
         for kind, (unit, _) in KINDS.items():
             for value in getattr(cfg, kind):
                 for seed in cfg.seeds:
-                    cands = [runs[RunSpec(system, *_run_kind(kind, value), seed, g).key]
-                             for g in cfg.gains_for(system)]
-                    best = dict(max(cands, key=lambda r: r["strehl_long"]))
-                    if "zeropoint" in best:
-                        zp = np.array(best.pop("zeropoint"))
-                        ref = runs[RunSpec(system, "nominal", 0.0, seed, best["gain"]).key]["wfs_mean_modes"]
-                        moved = np.array(best["wfs_mean_modes"]) - np.array(ref)
-                        best["offset_reached"] = round(float(moved @ zp / (zp @ zp)), 3)
-                        best["offset_error_nm"] = round(float(np.linalg.norm(moved - zp)), 1)
-                    best.pop("wfs_mean_modes", None)
-                    rows.append({**best, "kind": kind, "value": float(value), "unit": unit})
+                    for og in _og_variants(cfg, kind):
+                        cands = [runs[RunSpec(system, *_run_kind(kind, value), seed, g, og and value != 0).key]
+                                 for g in cfg.gains_for(system)]
+                        best = _offset_reached(dict(max(cands, key=lambda r: r["strehl_long"])), runs, seed)
+                        if cfg.og_compensation:
+                            best["og_compensation"] = og
+                        rows.append({**best, "kind": kind, "value": float(value), "unit": unit})
     return rows
+
+
+def _offset_reached(best: dict, runs: dict[str, dict], seed: int) -> dict:
+    """Replace the run's mean WFS-path modes by how far it went to its offset (runs before ``og_compensation``
+    stored the offset as ``zeropoint``)."""
+    offset = best.pop("offset", None) or best.pop("zeropoint", None)
+    if offset is not None:
+        zp = np.array(offset)
+        ref = runs[RunSpec(best["system"], "nominal", 0.0, seed, best["gain"]).key]["wfs_mean_modes"]
+        moved = np.array(best["wfs_mean_modes"]) - np.array(ref)
+        best["offset_reached"] = round(float(moved @ zp / (zp @ zp)), 3)
+        best["offset_error_nm"] = round(float(np.linalg.norm(moved - zp)), 1)
+    best.pop("wfs_mean_modes", None)
+    return best
 
 
 def _mean(rows: list[dict], key: str) -> float:
@@ -238,32 +266,49 @@ def _mean(rows: list[dict], key: str) -> float:
 def _groups(rows: list[dict]) -> dict[tuple, list[dict]]:
     g: dict[tuple, list[dict]] = {}
     for r in rows:
-        g.setdefault((r["kind"], r["value"], r["system"]), []).append(r)
+        g.setdefault((r["kind"], r["value"], r["system"], r.get("og_compensation", False)), []).append(r)
     return g
 
 
+def _og_range(rows: list[dict]) -> str:
+    """The mean optical gains of compensated rows, as "0.55-0.72" (empty: none measured)."""
+    g = [r["og_mean"] for r in rows if "og_mean" in r]
+    return "" if not g else f"{min(g):.2f}" + (f"-{max(g):.2f}" if max(g) - min(g) >= 0.005 else "")
+
+
 def table(rows: list[dict]) -> str:
-    """Long-exposure Strehl and science-path residual (mean over seeds) per perturbation, one column per system."""
+    """Long-exposure Strehl and science-path residual (mean over seeds) per perturbation, one column per system;
+    compensated NCPA rows (``x OG``) add the mean optical gain used."""
     systems = list(dict.fromkeys(r["system"] for r in rows))
     groups = _groups(rows)
-    lines = [f"{'perturbation':>24} | " + " | ".join(f"{s:>24}" for s in systems),
-             "(long-exposure Strehl, science-path residual nm; * = does not close, div = diverged)"]
-    for kind, value in dict.fromkeys((r["kind"], r["value"]) for r in rows):
+    og_any = any(r.get("og_compensation") for r in rows)
+    w = 31 if og_any else 24
+    lines = [f"{'perturbation':>24} | " + " | ".join(f"{s:>{w}}" for s in systems),
+             "(long-exposure Strehl, science-path residual nm; * = does not close, div = diverged"
+             + ("; x OG = NCPA zeropoint scaled by the optical gains g measured at the working point, mean g)"
+                if og_any else ")")]
+    for kind, value, og in dict.fromkeys((r["kind"], r["value"], r.get("og_compensation", False)) for r in rows):
+        if og and value == 0:
+            continue     # the nominal run again (it is in the JSON and starts the figure's dashed line)
         cells = []
         for s in systems:
-            sub = groups.get((kind, value, s))
+            sub = groups.get((kind, value, s, og))
             if not sub:
-                cells.append(f"{'-':>24}")
+                cells.append(f"{'-':>{w}}")
                 continue
             mark = "div" if any(r["diverged"] for r in sub) else ("*" if not all(r["closes"] for r in sub) else "")
             res = _mean(sub, "residual_nm")
-            cells.append(f"{_mean(sub, 'strehl_long'):.3f} {res:7.1f} nm {mark:<3}".rjust(24))
-        lines.append(f"{kind + ' ' + format(value, 'g') + ' ' + KINDS[kind][0]:>24} | " + " | ".join(cells))
+            g = _og_range(sub)
+            cell = f"{_mean(sub, 'strehl_long'):.3f} {res:7.1f} nm {mark:<3}" + (f" g {g}" if g else "")
+            cells.append(cell.rjust(w))
+        name = f"{kind} {value:g} {KINDS[kind][0]}" + (" x OG" if og else "")
+        lines.append(f"{name:>24} | " + " | ".join(cells))
     return "\n".join(lines)
 
 
 def plot(rows: list[dict], path: str | Path, title: str) -> None:
-    """PNG: long-exposure Strehl against each perturbation (one panel per kind), one line per system."""
+    """PNG: long-exposure Strehl against each perturbation (one panel per kind), one line per system (dashed:
+    the NCPA zeropoint scaled by the optical gains)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -274,21 +319,27 @@ def plot(rows: list[dict], path: str | Path, title: str) -> None:
     labels = {"cnn-unmod": "CNN + unmodulated", "linear-mod": "linear + modulated 3 λ/D",
               "linear-unmod": "linear + unmodulated"}
     kinds = [k for k in KINDS if any(r["kind"] == k for r in rows)]
-    systems = list(dict.fromkeys(r["system"] for r in rows))
     groups = _groups(rows)
-    fig, axes = plt.subplots(1, len(kinds), figsize=(3.6 * len(kinds) + 2.6, 3.9), squeeze=False)
+    fig, axes = plt.subplots(1, len(kinds), figsize=(max(3.6 * len(kinds), 5.5), 4.2), squeeze=False)
     for ax, kind in zip(axes[0], kinds):
-        for s in systems:
-            vals = sorted({r["value"] for r in rows if r["kind"] == kind and r["system"] == s})
-            sub = [groups[(kind, v, s)] for v in vals]
+        for s, og in dict.fromkeys((r["system"], r.get("og_compensation", False)) for r in rows
+                                   if r["kind"] == kind):
+            vals = sorted({r["value"] for r in rows if r["kind"] == kind and r["system"] == s
+                           and r.get("og_compensation", False) == og})
+            sub = [groups[(kind, v, s, og)] for v in vals]
             y = np.array([_mean(g, "strehl_long") for g in sub])
             e = np.array([np.std([r["strehl_long"] for r in g]) for g in sub])
             bad = np.array([not all(r["closes"] for r in g) for g in sub], bool)
-            ax.errorbar(vals, y, yerr=e, color=colours.get(s, "k"), lw=1.3, marker="o", ms=4, capsize=3,
-                        label=labels.get(s, s))
+            name = short = labels.get(s, s)
+            if og:
+                g = _og_range([r for grp in sub for r in grp])
+                name += ", zeropoint × optical gain" + (f" (mean g {g})" if g else "")
+                short += ", zeropoint × optical gain"
+            ax.errorbar(vals, y, yerr=e, color=colours.get(s, "k"), lw=1.3, marker="s" if og else "o", ms=4,
+                        capsize=3, ls="--" if og else "-", label=name)
             if bad.any():
-                ax.plot(np.array(vals)[bad], y[bad], "o", mfc="white", mec=colours.get(s, "k"), ms=7,
-                        label=f"{labels.get(s, s)}: does not close")
+                ax.plot(np.array(vals)[bad], y[bad], "s" if og else "o", mfc="white", mec=colours.get(s, "k"),
+                        ms=7, label=f"{short}: does not close")
         ax.set_xlabel(KINDS[kind][1])
         ax.set_ylim(0, 1)
         ax.grid(alpha=0.3)
@@ -301,8 +352,8 @@ def plot(rows: list[dict], path: str | Path, title: str) -> None:
                 names.append(n)
     order = sorted(range(len(names)), key=lambda i: ("does not close" in names[i], i))
     handles, names = [handles[i] for i in order], [names[i] for i in order]
-    axes[0][-1].legend(handles, names, fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0)
     fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    fig.tight_layout()    # before the legend, so the panels keep their width and the legend goes outside
+    axes[0][-1].legend(handles, names, fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0)
+    fig.savefig(path, dpi=120, bbox_inches="tight")   # the legend sits outside the axes
     plt.close(fig)

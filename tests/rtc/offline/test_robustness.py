@@ -128,13 +128,46 @@ def test_cli_runs_end_to_end_and_writes_the_documented_keys(tmp_path):
     assert rows[0]["gain"] == 0.7 and rows[0]["strehl_long"] > 0.3                   # the README's gain, closed
     assert rows[2]["ncpa_oob_nm"] > 0 and rows[2]["residual_nm"] > rows[0]["residual_nm"]
     assert rows[2]["offset_reached"] > 0.3 and "offset_error_nm" in rows[2]
+    assert not any(k.startswith("og_") for r in rows for k in r)        # no optical-gain runs unless asked
     assert png.stat().st_size > 10000
     assert len(list((tmp_path / "o" / "runs").glob("*.json"))) == 3
 
 
+def test_cli_og_compensation_adds_compensated_ncpa_rows(tmp_path):
+    from rtc.cli.eval import main
+
+    jpath, png = tmp_path / "r.json", tmp_path / "r.png"
+    argv = ["robustness", "--systems", "cnn-unmod", "--dm-shifts", "--rotations", "--wfs-shifts", "--ncpa", "0", "50",
+            "--og-compensation", "--og-iterations", "1", "--og-maps", "2", "--og-eps", "15", "--og-noisy",
+            "--frames", "200", "--settle", "50",
+            "--workers", "1", "--out", str(tmp_path / "o"), "--json", str(jpath), "--png", str(png), "--quiet"]
+    assert main(argv) == 0
+    rows = json.loads(jpath.read_text())
+    assert [(r["value"], r["og_compensation"]) for r in rows] == [(0.0, False), (0.0, True), (50.0, False),
+                                                                  (50.0, True)]
+    plain, comp = rows[2], rows[3]
+    assert "og_gains" not in plain and len(comp["og_gains"]) == 140 and len(comp["og_history"]) == 1
+    # the CNN under-reads at the closed-loop working point (README: optical gain below 1)
+    assert 0.2 < comp["og_min"] <= comp["og_mean"] < 1.0 and comp["og_maps"] == 2
+    assert comp["og_noisy"] and comp["og_eps_nm"] == 15.0
+    assert {"offset_reached", "offset_error_nm", "ncpa_oob_nm"} <= set(comp)
+    assert rows[1]["strehl_long"] == rows[0]["strehl_long"]            # zero NCPA: the one shared nominal run
+    assert len(list((tmp_path / "o" / "runs").glob("*.json"))) == 3
+    assert png.stat().st_size > 10000
+
+
+def test_table_marks_compensated_rows_with_their_gain():
+    rows = [{**_run("linear-mod", "ncpa", 50.0, 0.7, s), "unit": "nm", "og_compensation": og}
+            for s, og in ((0.57, False), (0.71, True))]
+    rows[1] |= {"og_mean": 0.773}
+    text = table(rows)
+    assert "ncpa 50 nm x OG" in text and "g 0.77" in text and "0.570" in text and "0.710" in text
+
+
 @pytest.mark.parametrize("argv", [["--systems", "banana"], ["--frames", "10", "--settle", "20"],
                                   ["--rotations", "90"], ["--magnitude", "9.5"], ["--ncpa", "-5"],
-                                  ["--workers", "0"], ["--dm-shifts", "x"]])
+                                  ["--workers", "0"], ["--dm-shifts", "x"], ["--og-eps", "0"],
+                                  ["--og-iterations", "0"]])
 def test_cli_usage_errors_exit_2(argv, tmp_path):
     from rtc.cli.eval import main
 
