@@ -233,7 +233,9 @@ def _progress(label: str, sim: subprocess.Popen, daemon: subprocess.Popen, res: 
             return f"the daemon exited with code {daemon.returncode} at frame ~{at}"
         if now > deadline:
             return f"time limit: {frames} frames not done in {timeout:g} s (at frame {at})"
-        if not quiet and first is not None and now - last > 5.0 and res.frames[-1] > first[1]:
+        # the rate needs time since the first science frame (several can arrive before this loop first looks)
+        if (not quiet and first is not None and now - last > 5.0 and res.frames[-1] > first[1]
+                and now > first[0]):
             done = res.frames[-1] + 1
             rate = (done - 1 - first[1]) / (now - first[0])
             print(f"  {label}: frame {done:>6d}/{frames}  {rate:6.1f} frames/s  ETA {(frames - done) / rate:5.0f} s  "

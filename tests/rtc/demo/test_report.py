@@ -75,3 +75,33 @@ def test_figures_are_written_with_the_conditions(tmp_path):
     title = conditions_title(settings, OL["conditions"])
     for part in ("magnitude 8", "seed 1", "r0 = 16 cm at 500 nm", "wind 14.2 m/s"):
         assert part in title
+
+
+def test_progress_survives_frames_that_arrive_before_it_first_looks(monkeypatch, capsys):
+    """Several science frames already collected when the progress loop first runs (a fast machine): the rate is
+    only printed once time has passed since the first one (this was a division by zero in `rtc demo`)."""
+    from rtc.demo import run as demo_run
+
+    class Proc:
+        def __init__(self, polls):
+            self.polls, self.returncode = list(polls), None
+
+        def poll(self):
+            return self.polls.pop(0) if self.polls else 0
+
+    clock = iter([100.0, 100.0, 106.0, 106.0, 112.0, 112.0])
+    monkeypatch.setattr(demo_run.time, "monotonic", lambda: next(clock, 120.0))
+    res = demo_run.CaseResult("cnn")
+    res.frames, res.strehl, res.resid_rms_nm = [10, 20, 30], [0.5, 0.6, 0.7], [100.0, 90.0, 80.0]
+    sim = Proc([None, None, None])
+    daemon = Proc([None] * 10)
+
+    def grow():  # the follower thread keeps adding science frames
+        res.frames.append(res.frames[-1] + 10)
+        res.strehl.append(0.7)
+        res.resid_rms_nm.append(80.0)
+
+    monkeypatch.setattr(demo_run.time, "sleep", lambda s: grow())
+    assert demo_run._progress("cnn", sim, daemon, res, 1000, 600.0, quiet=False) == ""
+    err = capsys.readouterr().err
+    assert "frames/s" in err and "ETA" in err  # printed once time had passed, with a finite rate
