@@ -38,10 +38,16 @@ class Progress:
         self.unit = unit
         self.enabled = enabled
         self.done = 0
+        self._resumed = 0  # units done before this run (a resumed job): not part of the rate
         self._stream = stream if stream is not None else sys.stderr
         self._tty = bool(getattr(self._stream, "isatty", lambda: False)())
         self._t0 = time.monotonic()
         self._last_decile = -1
+
+    def resume(self, n: int) -> None:
+        """Count ``n`` units already done by an earlier run (they do not count in the rate) and redraw."""
+        self._resumed += n
+        self.update(n)
 
     def update(self, n: int = 1) -> None:
         """Add ``n`` finished units and redraw."""
@@ -54,12 +60,13 @@ class Progress:
             return
         self._last_decile = decile
         elapsed = time.monotonic() - self._t0
-        rate = self.done / elapsed if elapsed > 0 else 0.0
+        new = self.done - self._resumed
+        rate = new / elapsed if elapsed > 0 and new > 0 else 0.0
         eta = (self.total - self.done) / rate if rate > 0 else float("nan")
         bar = "#" * int(frac * 30)
         line = (
             f"{self.label} [{bar:<30}] {self.done}/{self.total} {self.unit} "
-            f"{rate:.0f} {self.unit}/s, elapsed {elapsed:.0f} s, eta {eta:.0f} s"
+            f"{rate:.3g} {self.unit}/s, elapsed {elapsed:.0f} s, eta {eta:.0f} s"
         )
         self._stream.write(("\r" + line) if self._tty else (line + "\n"))
         self._stream.flush()

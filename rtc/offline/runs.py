@@ -35,7 +35,7 @@ def run_missing(specs: Sequence[Any], run_one: Callable[[Any, Any], dict], cfg: 
     (out / "runs").mkdir(parents=True, exist_ok=True)
     todo = [(run_one, s, cfg, str(out)) for s in specs if not (out / "runs" / f"{s.key}.json").exists()]
     bar = Progress(len(specs), label, "runs", enabled=progress)
-    bar.update(len(specs) - len(todo))
+    bar.resume(len(specs) - len(todo))
     if workers > 1 and len(todo) > 1:
         with mp.get_context("spawn").Pool(workers) as pool:
             for _ in pool.imap_unordered(_run, todo):
