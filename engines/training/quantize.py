@@ -69,45 +69,50 @@ def quantize_linear_path(src: str | Path, dst: str | Path, *, block_size: int = 
     """
     model = onnx.load(str(src))
     inits = {i.name: i for i in model.graph.initializer}
-    nodes, dropped, added, replaced = [], set(), [], []
+    nodes, added, replaced = [], [], []
     for node in model.graph.node:
         w_name = node.input[1] if node.op_type == "MatMul" and len(node.input) == 2 else ""
         if not (node.name.startswith(LINEAR_PATH_PREFIX) and w_name in inits
                 and np.prod(inits[w_name].dims) >= min_weights and len(inits[w_name].dims) == 2):
             nodes.append(node)
             continue
-        w = numpy_helper.to_array(inits[w_name])
-        q, scale = quantize_blocks(w, block_size)
-        q_init = numpy_helper.from_array(q, f"{w_name}_int8")
-        s_init = numpy_helper.from_array(scale, f"{w_name}_scales")
-        nodes.append(helper.make_node(
-            "MatMulNBits", [node.input[0], q_init.name, s_init.name], list(node.output), name=f"{node.name}_int8",
-            domain="com.microsoft", K=int(w.shape[0]), N=int(w.shape[1]), bits=8, block_size=block_size,
-            accuracy_level=accuracy_level))
-        dropped.add(w_name)
-        added += [q_init, s_init]
+        mm, mm_inits = _mmnb(node.input[0], numpy_helper.to_array(inits[w_name]), node.output[0], node.name,
+                             block_size, accuracy_level, init_name=w_name)
+        nodes.append(mm)
+        added += mm_inits
         replaced.append(node.name)
     if not replaced:
         return []
-    del model.graph.node[:]
-    model.graph.node.extend(nodes)
-    keep = [i for i in model.graph.initializer if i.name not in dropped]
-    del model.graph.initializer[:]
-    model.graph.initializer.extend(keep + added)
-    if not any(o.domain == "com.microsoft" for o in model.opset_import):
-        model.opset_import.append(helper.make_opsetid("com.microsoft", 1))
-    onnx.save(model, str(dst))
+    _save_rewritten(model, nodes, added, dst)
     return replaced
 
 
-def _mmnb(a: str, w: np.ndarray, out: str, name: str, block_size: int, accuracy_level: int) -> tuple:
-    """A MatMulNBits node ``out = a @ w`` and its two initializers."""
+def _mmnb(a: str, w: np.ndarray, out: str, name: str, block_size: int, accuracy_level: int,
+          init_name: str = "") -> tuple:
+    """A MatMulNBits node ``out = a @ w`` (named ``name_int8``) and its two initializers (``init_name`` or
+    ``name`` + ``_int8`` / ``_scales``)."""
     q, scale = quantize_blocks(w, block_size)
-    inits = [numpy_helper.from_array(q, f"{name}_int8"), numpy_helper.from_array(scale, f"{name}_scales")]
+    base = init_name or name
+    inits = [numpy_helper.from_array(q, f"{base}_int8"), numpy_helper.from_array(scale, f"{base}_scales")]
     node = helper.make_node("MatMulNBits", [a, inits[0].name, inits[1].name], [out], name=f"{name}_int8",
                             domain="com.microsoft", K=int(w.shape[0]), N=int(w.shape[1]), bits=8,
                             block_size=block_size, accuracy_level=accuracy_level)
     return node, inits
+
+
+def _save_rewritten(model: onnx.ModelProto, nodes: list, added: list, dst: str | Path) -> None:
+    """Write ``model`` with ``nodes`` as its graph, keeping the initializers they still use plus ``added``."""
+    g = model.graph
+    used = {i for n in nodes for i in n.input}
+    keep = [i for i in g.initializer if i.name in used]
+    del g.node[:]
+    g.node.extend(nodes)
+    del g.initializer[:]
+    g.initializer.extend(keep + added)
+    if not any(o.domain == "com.microsoft" for o in model.opset_import):
+        model.opset_import.append(helper.make_opsetid("com.microsoft", 1))
+    onnx.checker.check_model(model)
+    onnx.save(model, str(dst))
 
 
 def _features_at_zero(model: onnx.ModelProto, name: str) -> np.ndarray:
@@ -150,11 +155,10 @@ def _head_pattern(model: onnx.ModelProto) -> dict | None:
     else:
         return None
     gemm = by_out.get(sub.input[0])
-    if (getattr(gemm, "op_type", "") != "Gemm" or not gemm.name.startswith(HEAD_PREFIX) or gemm.input[1] not in inits
-            or any(a.name in ("transA",) and a.i for a in gemm.attribute)):
+    if getattr(gemm, "op_type", "") != "Gemm" or not gemm.name.startswith(HEAD_PREFIX) or gemm.input[1] not in inits:
         return None
     attrs = {a.name: helper.get_attribute_value(a) for a in gemm.attribute}
-    if attrs.get("alpha", 1.0) != 1.0 or attrs.get("beta", 1.0) != 1.0 or c.size != 1:
+    if attrs.get("transA", 0) or attrs.get("alpha", 1.0) != 1.0 or attrs.get("beta", 1.0) != 1.0 or c.size != 1:
         return None
     w = numpy_helper.to_array(inits[gemm.input[1]]).astype(np.float64)
     w = w.T if attrs.get("transB", 0) else w  # (K, N)
@@ -227,17 +231,7 @@ def quantize_dense(src: str | Path, dst: str | Path, *, block_size: int = 32, ac
         replaced.append(pat["gemm"].name)
         layout, last = "head, linear", "dense_out"
     new_nodes.append(helper.make_node("Add", [last, "head_bias"], [g.output[0].name], name=f"{HEAD_PREFIX}bias"))
-    nodes = [n for n in g.node if id(n) not in drop] + new_nodes
-    used = {i for n in nodes for i in n.input}
-    keep = [i for i in g.initializer if i.name in used]
-    del g.node[:]
-    g.node.extend(nodes)
-    del g.initializer[:]
-    g.initializer.extend(keep + new_inits)
-    if not any(o.domain == "com.microsoft" for o in model.opset_import):
-        model.opset_import.append(helper.make_opsetid("com.microsoft", 1))
-    onnx.checker.check_model(model)
-    onnx.save(model, str(dst))
+    _save_rewritten(model, [n for n in g.node if id(n) not in drop] + new_nodes, new_inits, dst)
     return {"layout": layout, "replaced": replaced}
 
 
