@@ -189,12 +189,16 @@ class ModalController:
             return False
         self.last_clipped = mfilt_update(self.cmd, modeval, self._zp_arg, self._gm, self._oml_arg, self._lim,
                                          self._nlim, self.limit_hits, self._tmp, self._mask, self._no_clip_below)
+        self._count_step()
+        return True
+
+    def _count_step(self) -> None:
+        """One closed-loop step done: count it, and open the loop after the last of ``step N``."""
         self.frames_closed += 1
         if self.steps_left > 0:
             self.steps_left -= 1
             if self.steps_left == 0:
                 self.closed, self.steps_left = False, -1
-        return True
 
     def update_checked(self, modeval: np.ndarray) -> bool | None:
         """:meth:`update` with the engine output's NaN/Inf test folded into the clip test (loop closed only).
@@ -230,9 +234,5 @@ class ModalController:
                 np.maximum(new, self._nlim, out=new)
         self._spare, self.cmd = self.cmd, new
         self.last_clipped = n
-        self.frames_closed += 1
-        if self.steps_left > 0:
-            self.steps_left -= 1
-            if self.steps_left == 0:
-                self.closed, self.steps_left = False, -1
+        self._count_step()
         return True
