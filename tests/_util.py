@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 import time
 
 
@@ -13,3 +14,16 @@ def wait_until(pred, timeout: float = 5.0) -> bool:
             return False
         time.sleep(0.005)
     return True
+
+
+def produce_frames(stream, frame, stop: threading.Event, period_s: float = 0.005) -> threading.Thread:
+    """Start a daemon thread writing ``frame`` to ``stream`` every ``period_s`` until ``stop`` is set (a camera)."""
+
+    def produce():
+        while not stop.is_set():
+            stream.write(frame)
+            time.sleep(period_s)
+
+    th = threading.Thread(target=produce, daemon=True)
+    th.start()
+    return th

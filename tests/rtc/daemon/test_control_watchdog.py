@@ -14,6 +14,7 @@ from rtc.daemon.loop import RtcLoop
 from rtc.daemon.protocol import request
 from rtc.daemon.sdnotify import Notifier
 from rtc.daemon.server import ControlServer
+from tests._util import produce_frames
 from tests._util import wait_until as _wait
 
 INTERVAL_US = 100_000  # WatchdogSec 0.1 s: WATCHDOG=1 every 50 ms while healthy
@@ -38,13 +39,7 @@ def watched(loop_config, camera, kit, tmp_path):
     stop = threading.Event()
     th = threading.Thread(target=loop.run, kwargs={"stop": stop, "on_boundary": notifier.watchdog}, daemon=True)
     th.start()
-
-    def produce():
-        while not stop.is_set():
-            cam.write(kit.reference_raw)
-            time.sleep(0.005)
-    prod = threading.Thread(target=produce, daemon=True)
-    prod.start()
+    prod = produce_frames(cam, kit.reference_raw, stop)
 
     def recv(seconds: float) -> list[bytes]:
         got, end = [], time.monotonic() + seconds

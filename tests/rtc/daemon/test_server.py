@@ -16,6 +16,7 @@ from rtc.daemon.config import load_loop_config
 from rtc.daemon.loop import RtcLoop
 from rtc.daemon.protocol import pack, unpack
 from rtc.daemon.server import ControlServer
+from tests._util import produce_frames
 from tests._util import wait_until as _wait
 
 
@@ -32,13 +33,7 @@ def run_daemon(loop_config, camera, kit, **sections):
     stop = threading.Event()
     th = threading.Thread(target=loop.run, kwargs={"stop": stop}, daemon=True)
     th.start()
-
-    def produce():
-        while not stop.is_set():
-            cam.write(kit.reference_raw)
-            time.sleep(0.005)
-    prod = threading.Thread(target=produce, daemon=True)
-    prod.start()
+    prod = produce_frames(cam, kit.reference_raw, stop)
     sock = zmq.Context.instance().socket(zmq.REQ)
     sock.setsockopt(zmq.RCVTIMEO, 5000)
     sock.setsockopt(zmq.LINGER, 0)

@@ -17,7 +17,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.dirname(os.path.a
 
 
 def _keep_posting(post, until, timeout=5.0):
-    """Post frames until ``until()`` is true (the health check runs after frames, twice a second)."""
+    """Post frames until ``until()`` is true (the health check runs after frames, twice a second; a reopened
+    reader may miss the first posts)."""
     t0 = time.monotonic()
     while not until():
         assert time.monotonic() - t0 < timeout, "condition not reached"
@@ -90,11 +91,7 @@ def test_a_truncated_camera_file_opens_the_loop_zeroes_the_dm_and_waits_for_it(r
         cam2 = Stream.create(names["cam"], kit.frame_shape, np.float32, exist_ok="replace")  # camera back
         assert _wait(lambda: not loop.input_lost, 5.0)
         n = loop.timer.frames
-        t0 = time.monotonic()
-        while loop.timer.frames <= n:
-            assert time.monotonic() - t0 < 5
-            cam2.write(kit.reference_raw)
-            time.sleep(0.02)
+        _keep_posting(lambda: cam2.write(kit.reference_raw), lambda: loop.timer.frames > n)
     assert not loop.controller.closed  # the operator closes it again
     cam2.close()
 
@@ -124,11 +121,7 @@ def test_a_writer_that_died_mid_write_is_logged_once_then_taken_over(running, ki
     cam2 = Stream.create(names["cam"], kit.frame_shape, np.float32, exist_ok="replace")  # a new camera
     assert _wait(lambda: not loop.input_lost, 5.0)
     n = loop.timer.frames
-    t0 = time.monotonic()
-    while loop.timer.frames <= n:
-        assert time.monotonic() - t0 < 5
-        cam2.write(kit.reference_raw)
-        time.sleep(0.02)
+    _keep_posting(lambda: cam2.write(kit.reference_raw), lambda: loop.timer.frames > n)
     cam2.close()
 
 
