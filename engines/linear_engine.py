@@ -244,6 +244,8 @@ class FoldedLinear:
         if not (flux > prm.min_flux) or flux != flux or flux == float("inf"):
             raise LowFluxError(f"frame flux {flux:.4g} <= min_flux {prm.min_flux:.4g} (source lost or shutter "
                                "closed?); frame skipped", flux)
+        pre.flux_sum += flux
+        pre.flux_frames += 1
         np.take(src, self.pixels, out=self._xv)
         np.dot(self.matrix, self._xv, out=out)
         np.multiply(out, float(prm.image_norm) / flux, out=out)

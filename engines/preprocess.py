@@ -225,6 +225,9 @@ class Preprocessor:
         self._grid_strides = ((y2 - y0) * w * item, (x1 - x0) * item, w * item, item)
         self._view_key: object = None  # the array the cached strided view reads (raw frame or _work)
         self._view: np.ndarray | None = None
+        # flux of the frames normalised since the owner last reset these (the daemon's bright/faint switch)
+        self.flux_sum = 0.0
+        self.flux_frames = 0
 
     @property
     def input_shape(self) -> tuple[int, int, int]:
@@ -277,6 +280,8 @@ class Preprocessor:
         if not (flux > prm.min_flux) or flux != flux or flux == float("inf"):
             raise LowFluxError(f"frame flux {flux:.4g} <= min_flux {prm.min_flux:.4g} (source lost or shutter "
                                "closed?); frame skipped", flux)
+        self.flux_sum += flux
+        self.flux_frames += 1
         flat = self._out_flat
         scale = float(prm.image_norm) / flux  # a Python float: numpy applies it as float32, as np.float32(scale) would
         if self._grid:

@@ -2,7 +2,8 @@
 
 Each layer is one large periodic von Karman screen (:mod:`sim_hw.screens`), made once and seeded, weighted by its
 Cn2 fraction and translated at its wind velocity with bilinear sub-pixel interpolation; :meth:`Atmosphere.opd_nm`
-sums the layers over the pupil at time ``t``. No scintillation (on-axis, geometric sum of layers).
+sums the layers over the pupil at time ``t``, plus the low-wind-effect petal pistons of a segmented pupil when
+``lwe_petal_rms_nm`` is set. No scintillation (on-axis, geometric sum of layers).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from .screens import von_karman_screen
 __all__ = ["Atmosphere"]
 
 log = logging.getLogger(__name__)
+_LWE_TERMS = 8
 
 
 class Atmosphere:
@@ -54,6 +56,23 @@ class Atmosphere:
         self._ar = np.arange(n + 1)
         self._li = np.arange(n_layers)[:, None, None]
         log.debug("atmosphere: %d layers of %d^2 px (%.1f m)", n_layers, size, size * self.pixel_m)
+        self._petals = None
+        if cfg.lwe_petal_rms_nm:
+            from .pupils import petal_masks
+
+            self._petals = petal_masks(n, diameter_m).astype(np.float32)          # (6, n, n)
+            # per petal: 8 cosines, frequencies uniform up to the bandwidth, random phases (one seeded draw)
+            self._lwe_f = rng.uniform(0.05, 1.0, size=(6, _LWE_TERMS)) * cfg.lwe_bandwidth_hz
+            self._lwe_phi = rng.uniform(0.0, 2 * np.pi, size=(6, _LWE_TERMS))
+
+    def petal_pistons_nm(self, t_s: float) -> np.ndarray:
+        """The six differential petal pistons (nm, mean 0) of the low-wind effect at ``t_s``; zeros without it."""
+        if self._petals is None:
+            return np.zeros(6)
+        p = np.cos(2 * np.pi * self._lwe_f * t_s + self._lwe_phi).sum(axis=1)
+        p -= p.mean()
+        # sum of J unit cosines: variance J/2 per petal, (1 - 1/6) of it left after removing the mean
+        return p * (self.cfg.lwe_petal_rms_nm / np.sqrt(_LWE_TERMS / 2 * 5 / 6))
 
     def opd_nm(self, t_s: float, out: np.ndarray | None = None) -> np.ndarray:
         """Summed OPD (nm) over the pupil grid at time ``t_s`` (s); (n, n) float32."""
@@ -69,6 +88,8 @@ class Atmosphere:
         top = sub[:, :-1, :-1] * (1 - fx) + sub[:, :-1, 1:] * fx
         bot = sub[:, 1:, :-1] * (1 - fx) + sub[:, 1:, 1:] * fx
         res = np.sum(top * (1 - fy) + bot * fy, axis=0, dtype=np.float32)
+        if self._petals is not None:
+            res += np.tensordot(self.petal_pistons_nm(t_s).astype(np.float32), self._petals, axes=1)
         if out is None:
             return res
         out[...] = res

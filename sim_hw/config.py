@@ -48,9 +48,12 @@ class TelescopeConfig:
 
 @dataclass(frozen=True)
 class WfsConfig:
-    """Pyramid WFS geometry (see docs/architecture.md: (2P, 2P) frame, pupils P - 4 px across)."""
+    """Pyramid WFS geometry (see docs/architecture.md: (2P, 2P) frame, pupils P - 2 margin px across)."""
 
     pupil_box_px: int = field(default=24, metadata=bounds(8, 512))        # P, detector px per quadrant
+    # Dark detector pixels between the geometric pupil and each side of its P-px box: the unmodulated pyramid
+    # diffracts light outside the geometric pupil, and the engine zeroes a 2-px border of each box.
+    pupil_margin_px: int = field(default=2, metadata=bounds(0, 128))
     sampling: int = field(default=2, metadata=bounds(1, 8))               # simulation px per detector px
     padding_q: float = field(default=3.0, metadata=bounds(1.0, 16.0))     # FFT size / pupil px (focal px per l/D)
     allow_low_padding: bool = False                                       # q < 3 only when explicitly wanted
@@ -66,7 +69,10 @@ class WfsConfig:
         if self.padding_q < 3.0 and not self.allow_low_padding:
             _fail("wfs", "padding_q", f"must be >= 3 (got {self.padding_q}); set wfs.allow_low_padding = true "
                   "to accept pupil-plane wrap-around errors")
-        n = (self.pupil_box_px - 4) * self.sampling
+        if self.pupil_box_px - 2 * self.pupil_margin_px < 4:
+            _fail("wfs", "pupil_margin_px", f"{self.pupil_margin_px} leaves a pupil of "
+                  f"{self.pupil_box_px - 2 * self.pupil_margin_px} px in a {self.pupil_box_px}-px box (need >= 4)")
+        n = self.n_pupil
         m = int(round(self.padding_q * n))
         if m % 2:
             _fail("wfs", "padding_q", f"q * N = {self.padding_q} * {n} must be an even integer")
@@ -77,7 +83,7 @@ class WfsConfig:
     @property
     def n_pupil(self) -> int:
         """N, simulation pixels across the pupil diameter."""
-        return (self.pupil_box_px - 4) * self.sampling
+        return (self.pupil_box_px - 2 * self.pupil_margin_px) * self.sampling
 
     @property
     def fft_size(self) -> int:
@@ -100,6 +106,9 @@ class DmConfig:
     crosstalk: float = field(default=0.15, metadata=bounds(0.01, 0.9))
     pitch_m: float = field(default=0.0, metadata=bounds(0.0, 10.0))        # 0 -> D / n_act
     stroke_um: float = field(default=1.75, metadata=bounds(0.01, 100.0))   # |surface| limit per actuator
+    # Petal-segmented mirror (the ELT's M4; telescope.pupil = "elt_toy"): an actuator pushes its own petal only,
+    # so petal pistons are DM degrees of freedom and no influence function bridges a spider.
+    segmented: bool = False
 
 
 @dataclass(frozen=True)
@@ -145,6 +154,11 @@ class AtmosphereConfig:
     wind_scale: float = field(default=1.0, metadata=bounds(0.0, 100.0))
     screen_px: int = field(default=0, metadata=bounds(0, 16384))   # 0 -> power of 2 >= max(4 L0, 8 D)
     enabled: bool = True
+    # Low-wind effect / petal piston of a segmented pupil (telescope.pupil = "elt_toy"): each petal's piston is
+    # a sum of 8 random cosines with frequencies up to lwe_bandwidth_hz, this rms per petal (differential: the
+    # mean over the petals is removed). 0: none.
+    lwe_petal_rms_nm: float = field(default=0.0, metadata=bounds(0.0, 1e5))
+    lwe_bandwidth_hz: float = field(default=2.0, metadata=bounds(0.0, 1000.0, lo_open=True))
 
     def __post_init__(self):
         n = len(self.heights_m)
@@ -257,6 +271,12 @@ class SimConfig:
     def __post_init__(self):
         if self.modes.kind == "petals+fourier" and self.telescope.pupil != "elt_toy":
             _fail("modes", "kind", "'petals+fourier' needs telescope.pupil = 'elt_toy'")
+        if self.atmosphere.lwe_petal_rms_nm and self.telescope.pupil != "elt_toy":
+            _fail("atmosphere", "lwe_petal_rms_nm", "petal pistons need telescope.pupil = 'elt_toy'")
+        if self.dm.segmented and self.telescope.pupil != "elt_toy":
+            _fail("dm", "segmented", "a petal-segmented DM needs telescope.pupil = 'elt_toy'")
+        if self.dm.segmented and self.misregistration.dm_rotation_deg:
+            _fail("misregistration", "dm_rotation_deg", "not supported with dm.segmented")
 
 
 def config_names() -> list[str]:

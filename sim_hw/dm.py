@@ -47,10 +47,18 @@ class DeformableMirror:
         Misregistration: (x, y) shift of the actuator grid against the pupil, actuator pitches.
     rotation_deg : float
         Misregistration: rotation of the grid about the pupil centre (before the shift), degrees, from +x to +y.
+    segments : (S, N, N) bool, optional
+        A segmented mirror (``dm.segmented``, the ELT's M4 petals): each actuator belongs to the segment its
+        nominal centre falls in (``segment_of``) and pushes that segment only, its influence normalised so a
+        segment's actuators sum to 1 over it: a segment's piston is a real (exact) degree of freedom and no
+        actuator couples two segments across a spider.
+    segment_of : callable, optional
+        ``segment_of(y_m, x_m) -> segment index`` of a position (m from the pupil centre); needed with
+        ``segments``.
     """
 
     def __init__(self, cfg, n: int, diameter_m: float, shift_act: tuple[float, float] = (0.0, 0.0),
-                 rotation_deg: float = 0.0):
+                 rotation_deg: float = 0.0, segments: np.ndarray | None = None, segment_of=None):
         self.n_act = na = cfg.n_act
         self.n = n
         self.pitch_m = p = cfg.pitch_m or diameter_m / cfg.n_act
@@ -76,6 +84,20 @@ class DeformableMirror:
             self._g32 = gy.astype(np.float32)
             self._g32t = np.ascontiguousarray(gx.astype(np.float32).T)
         self.clipped = 0   # actuators clipped at the stroke limit by the last call
+        self.segments = None
+        if segments is not None:
+            if self.rotation_deg:
+                raise SimShapeError("a segmented DM does not take a rotation misregistration")
+            ay, ax = np.meshgrid(a, a, indexing="ij")
+            own = np.asarray(segment_of(ay, ax), int)             # (n_act, n_act) segment of each actuator
+            self.segments = np.asarray(segments, bool)
+            self._own = np.stack([own == k for k in range(len(self.segments))]).astype(np.float32)
+            # Partition of unity on each segment: a segment's actuators' influences sum to 1 over it, so equal
+            # commands move it as a rigid piston (its edges would otherwise sag where the Gaussians of the
+            # actuators beyond the spider are missing). Weight = segment mask / that sum.
+            gyn, gxn = self.profiles.astype(np.float32), self.profiles.astype(np.float32).T
+            total = np.stack([gyn @ o @ gxn for o in self._own])
+            self._seg32 = (self.segments / np.maximum(total, 1e-6)).astype(np.float32)
 
     @property
     def misregistered(self) -> bool:
@@ -101,7 +123,21 @@ class DeformableMirror:
         c = self.clip(command_um)
         if self._gy is not None:
             return (self._gy * c.reshape(1, -1)) @ self._gxt
+        if self.segments is not None:   # each segment moved by its own actuators only
+            return np.einsum("syx,syx->yx", self._seg32, self._g32 @ (self._own * c) @ self._g32t)
         return self._g32 @ c @ self._g32t
+
+    def influence(self, mask: np.ndarray) -> np.ndarray:
+        """(mask pixels, n_act^2) float64 surface (um) of each nominal actuator's unit poke over ``mask``.
+
+        What a modal basis of a segmented mirror is built on (the separable profiles cannot express the
+        segment edges); n_pix x n_act^2, so meant for small grids."""
+        g = self.profiles
+        h = np.einsum("ya,xb->yxab", g, g)
+        if self.segments is not None:
+            act_seg = np.argmax(self._own, axis=0)                 # (n_act, n_act) segment of each actuator
+            h = h * self._seg32[act_seg].transpose(2, 3, 0, 1)     # its segment's weight at every pixel
+        return h[mask].reshape(int(mask.sum()), -1)
 
     def opd_nm(self, command_um: np.ndarray) -> np.ndarray:
         """Wavefront OPD (nm) = 2 x surface, (N, N) float32."""

@@ -88,9 +88,14 @@ class ModalBasis:
     def phase(self) -> np.ndarray:
         """(n_modes, N, N) float32 OPD (nm) of each mode per nm of coefficient, zero outside the mask (lazy)."""
         if self._phase is None:
-            g = self.dm.profiles.astype(np.float32)
-            c = self.m2c.T.reshape(self.n_modes, self.dm.n_act, self.dm.n_act)
-            self._phase = (g @ c @ g.T) * np.float32(2000.0) * self.mask
+            if getattr(self.dm, "segments", None) is not None:   # segment edges: the explicit influence matrix
+                ph = np.zeros((self.n_modes, *self.mask.shape), np.float32)
+                ph[:, self.mask] = (self.dm.influence(self.mask) @ self.m2c).T * 2000.0
+                self._phase = ph
+            else:
+                g = self.dm.profiles.astype(np.float32)
+                c = self.m2c.T.reshape(self.n_modes, self.dm.n_act, self.dm.n_act)
+                self._phase = (g @ c @ g.T) * np.float32(2000.0) * self.mask
         return self._phase
 
     @property
@@ -101,7 +106,10 @@ class ModalBasis:
             g = self.dm.profiles
             ph = self.phase[:, self.mask].astype(np.float64)
             # <phase_i, opd(e_j)> / npix with opd(e_j) the (masked) OPD of a unit actuator poke.
-            pokes = (2000.0 * np.einsum("ya,xb->yxab", g, g)[self.mask]).reshape(npix, -1)
+            if getattr(self.dm, "segments", None) is not None:
+                pokes = 2000.0 * self.dm.influence(self.mask)
+            else:
+                pokes = (2000.0 * np.einsum("ya,xb->yxab", g, g)[self.mask]).reshape(npix, -1)
             self._c2m = ((ph @ pokes) / npix).astype(np.float32)
         return self._c2m
 
@@ -191,21 +199,27 @@ def _build(cfg, dm, mask: np.ndarray):
     w = mask.astype(float)
     npix = mask.sum()
     g = dm.profiles
-    # Gram matrix of the actuators on the pupil, from the separable profiles (no N^2 x n_act^2 matrix).
-    t = np.einsum("yx,xb,xd->ybd", w, g, g).reshape(n, na * na)
-    u = np.einsum("ya,yc->yac", g, g).reshape(n, na * na)
-    gram = (u.T @ t).reshape(na, na, na, na).transpose(0, 2, 1, 3).reshape(na * na, na * na)
     f, freqs = _candidate_maps(cfg, n, diameter, mask)
-    full = np.zeros((len(f), n, n))
-    full[:, mask] = f
-    rhs = np.einsum("ya,kyx,xb->abk", g, full, g, optimize=True).reshape(na * na, len(f))
-    del full
+    segmented = getattr(dm, "segments", None) is not None
+    if segmented:  # segment edges break the separable form: the explicit (pixels, actuators) influence matrix
+        infl = dm.influence(mask)
+        gram = infl.T @ infl
+        rhs = infl.T @ f.T
+    else:
+        # Gram matrix of the actuators on the pupil, from the separable profiles (no N^2 x n_act^2 matrix).
+        t = np.einsum("yx,xb,xd->ybd", w, g, g).reshape(n, na * na)
+        u = np.einsum("ya,yc->yac", g, g).reshape(n, na * na)
+        gram = (u.T @ t).reshape(na, na, na, na).transpose(0, 2, 1, 3).reshape(na * na, na * na)
+        full = np.zeros((len(f), n, n))
+        full[:, mask] = f
+        rhs = np.einsum("ya,kyx,xb->abk", g, full, g, optimize=True).reshape(na * na, len(f))
+        del full
     # Regularise so actuators the pupil barely sees get small commands, not huge ones.
     eps = max(cfg.modes.regularisation, 1e-9) * np.max(np.diag(gram))
     cho = scipy.linalg.cho_factor(gram + eps * np.eye(na * na))
     cmd = scipy.linalg.cho_solve(cho, rhs)             # (n_act^2, n_candidates) least-squares DM fits
     del rhs, gram
-    h = np.einsum("ya,xb->yxab", g, g)[mask].reshape(npix, na * na) / np.sqrt(npix)
+    h = (infl if segmented else np.einsum("ya,xb->yxab", g, g)[mask].reshape(npix, na * na)) / np.sqrt(npix)
     fitted = h @ cmd                                    # fitted candidates on the pupil, unit-norm scaled
     keep, q, qcmd = _select(fitted, cmd, cfg.modes.n_modes + 1, cfg.modes.reject_tol)
     if len(keep) < cfg.modes.n_modes + 1:

@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["pupil_coordinates", "magellan_pupil", "elt_toy_pupil", "circular_pupil", "make_pupil", "petal_masks"]
+__all__ = ["pupil_coordinates", "magellan_pupil", "elt_toy_pupil", "circular_pupil", "make_pupil", "petal_masks",
+           "petal_of"]
 
 _SUPERSAMPLE = 4
 
@@ -86,11 +87,16 @@ def elt_toy_pupil(n: int, diameter_m: float = 6.5, spider_fraction: float = 0.03
     return _area_fraction(func, n, diameter_m)
 
 
+def petal_of(y: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Index (0-5) of the ELT-toy petal sector of each position (any units), sectors centred at 0, 60, ... 300
+    degrees, bounded by the spiders at 30 + 60 i degrees."""
+    ang = np.mod(np.degrees(np.arctan2(y, x)) + 30.0, 360.0)
+    return np.minimum((ang // 60.0).astype(int), 5)
+
+
 def petal_masks(n: int, diameter_m: float = 6.5) -> np.ndarray:
     """Boolean (6, n, n) indicator of the six ELT-toy petal sectors, centred at 0, 60, ... 300 degrees."""
-    y, x = pupil_coordinates(n, diameter_m)
-    ang = np.mod(np.degrees(np.arctan2(y, x)) + 30.0, 360.0)
-    idx = (ang // 60.0).astype(int)
+    idx = petal_of(*pupil_coordinates(n, diameter_m))
     return np.stack([idx == i for i in range(6)])
 
 

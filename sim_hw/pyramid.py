@@ -56,6 +56,7 @@ class PyramidSensor:
         self.n = n
         self.m = m = wfs.fft_size
         self.box = wfs.pupil_box_px
+        self.margin = wfs.pupil_margin_px
         self.b = wfs.sampling
         self.sep = self.box * self.b               # pupil separation, simulation px
         self.wavelength_nm = wfs.wavelength_nm
@@ -123,7 +124,7 @@ class PyramidSensor:
         d = n // b
         for qy in range(2):
             for qx in range(2):
-                y0, x0 = qy * box + 2, qx * box + 2
+                y0, x0 = qy * box + self.margin, qx * box + self.margin
                 out[y0:y0 + d, x0:x0 + d] = binned >= threshold
         return out
 

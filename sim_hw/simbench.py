@@ -14,7 +14,7 @@ from .atmosphere import Atmosphere
 from .camera import EmccdCamera, photons_per_frame
 from .dm import DeformableMirror
 from .modes import ModalBasis, build_modal_basis
-from .pupils import make_pupil
+from .pupils import make_pupil, petal_masks, petal_of
 from .pyramid import PyramidSensor
 from .science import ScienceCamera
 
@@ -45,7 +45,9 @@ class SimBench:
         self.pupil = make_pupil(cfg.telescope.pupil, n, d)
         self.mask = self.pupil >= 0.5
         mis = cfg.misregistration
-        self.dm = DeformableMirror(cfg.dm, n, d, shift_act=mis.dm_shift_act, rotation_deg=mis.dm_rotation_deg)
+        seg = {"segments": petal_masks(n, d), "segment_of": petal_of} if cfg.dm.segmented else {}
+        self.dm = DeformableMirror(cfg.dm, n, d, shift_act=mis.dm_shift_act, rotation_deg=mis.dm_rotation_deg,
+                                   **seg)
         # Independent streams for the screens and the camera noise, both from the one seed.
         ss = np.random.SeedSequence(seed)
         screen_seq, self._noise_seq = ss.spawn(2)

@@ -93,8 +93,14 @@ def make_kit(directory: str | Path, p: int = 24, n_modes: int = 100, n_act: int 
     return SyntheticKit(engine_path, m2c_path, (2 * p, 2 * p), ref_raw, n_modes, n_act)
 
 
-def write_config(path: str | Path, kit: SyntheticKit, engine: str | Path | None = None, **sections: dict) -> Path:
-    """Write a loop TOML for ``kit`` (engine and M2C paths filled in); ``sections`` add/override tables."""
+def write_config(path: str | Path, kit: SyntheticKit, engine: str | Path | dict | None = None,
+                 **sections: dict) -> Path:
+    """Write a loop TOML for ``kit`` (engine and M2C paths filled in); ``sections`` add/override tables.
+
+    ``engine`` is the engine file, or a dict of ``[engine]`` keys added to the kit's engine path."""
+    if isinstance(engine, dict):
+        sections = {**sections, "engine": engine}
+        engine = None
     tables: dict[str, dict] = {"engine": {"path": str(engine or kit.engine_path)}, "dm": {"m2c": str(kit.m2c_path)}}
     top: dict = {}
     for name, values in sections.items():

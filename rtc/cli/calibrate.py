@@ -41,6 +41,9 @@ def _build_parser() -> argparse.ArgumentParser:
                    help="push-pull amplitude, nm OPD (default 0.01 rad unmodulated, 0.03 rad modulated)")
     p.add_argument("--cutoff", type=float, default=None, help="relative SVD cutoff (default 1e-3)")
     p.add_argument("--seed", type=int, default=0, help="bench seed (default 0)")
+    p.add_argument("--border", type=int, default=2, metavar="PX",
+                   help="zero frame inside each pupil crop, pixels (default 2, MagAO-X's zeroPad; the shipped "
+                        "small models use 0)")
     bench = p.add_argument_group("bench (streams backend: poke a DM stream, read a camera stream)")
     bench.add_argument("--streams", action="store_true", help="calibrate through streams instead of sim_hw")
     bench.add_argument("--dm-stream", default="dm00disp", help="DM stream to poke, µm surface (default dm00disp)")
@@ -84,9 +87,9 @@ def main(argv: list[str] | None = None) -> int:
             m2c = np.load(args.m2c) if args.m2c else bench.modes.m2c
             backend = StreamsBackend(args.dm_stream, args.camera_stream, m2c, modulated=args.modulated,
                                      wavelength_nm=bench.cfg.wfs.wavelength_nm, settle_frames=args.settle,
-                                     average_frames=args.average)
+                                     average_frames=args.average, border=args.border)
         else:
-            backend = SimBackend(bench, args.modulated)
+            backend = SimBackend(bench, args.modulated, border=args.border)
         try:
             result = calibrate(backend, amplitude_nm=args.amplitude_nm, cutoff=args.cutoff or DEFAULT_CUTOFF,
                                progress=not args.quiet, extra={"sim": args.sim, "seed": args.seed,

@@ -1,6 +1,6 @@
 """``rtc eval dynamic-range``: open-loop relative error vs input rms for CNN and linear reconstructors.
 
-(Also ``closed-loop``, ``budget``, ``noise`` and ``robustness``: see ``rtc eval --help``.)
+(Also ``closed-loop``, ``budget``, ``noise``, ``robustness`` and ``geometry``: see ``rtc eval --help``.)
 
 Where it sits: CLI over :mod:`rtc.offline.evaluate`. Cases: unmodulated pyramid + CNN (``--model``), unmodulated +
 linear (``--linear-unmod``), modulated + linear (``--linear-mod``). The defaults are the shipped small-config
@@ -73,12 +73,17 @@ def _build_parser() -> argparse.ArgumentParser:
                        "baseline's high-order gain factor). Resumable: runs already in OUT/runs are kept.")
     c.add_argument("--sim", default="small", help="simulator config (default small)")
     c.add_argument("--systems", default=",".join(("cnn-unmod", "linear-mod", "linear-unmod")),
-                   help="comma list of cnn-unmod, linear-mod, linear-unmod")
+                   help="comma list of cnn-unmod, linear-mod, linear-unmod, cnn-faint-unmod (the faint-star CNN) "
+                   "and cnn-pair-unmod (the bright/faint pair: the CNN the daemon's flux switch runs at that "
+                   "magnitude, threshold from rtc/configs/<sim>_cnn.toml); default the first three")
     c.add_argument("--magnitudes", type=float, nargs="+", default=[4.0, 8.0, 10.0, 12.0, 14.0])
-    c.add_argument("--seeing", nargs="+", default=["0.16:1"], metavar="R0:WIND",
-                   help="r0 at 500 nm (m) and wind-speed scale pairs (default 0.16:1)")
+    c.add_argument("--seeing", nargs="+", default=["0.16:1"], metavar="R0:WIND[:LWE]",
+                   help="r0 at 500 nm (m), wind-speed scale and optionally the low-wind-effect petal piston rms "
+                   "(nm, ELT toy only) (default 0.16:1)")
     c.add_argument("--seeds", type=int, nargs="+", default=[1, 2])
     c.add_argument("--gains", type=float, nargs="+", default=[0.2, 0.35, 0.5, 0.7])
+    c.add_argument("--gains-at", nargs="+", default=[], metavar="MAG:G,G,...",
+                   help="gains tried at one magnitude instead of --gains, e.g. 4:0.7,0.9 14:0.05,0.1")
     c.add_argument("--ho-factors", type=float, nargs="+", default=[1.0, 1.5],
                    help="high-order gain factors tried for linear + modulated (default 1 1.5)")
     c.add_argument("--frames", type=int, default=2000, help="frames per run (default 2000 = 1 s at 2 kHz)")
@@ -112,6 +117,19 @@ def _build_parser() -> argparse.ArgumentParser:
     n.add_argument("--noise-draws", type=int, default=8)
     n.add_argument("--out", default="noise")
     n.add_argument("--quiet", action="store_true")
+    g = sub.add_parser("geometry", help="light on the engine and linear noise per pupil margin and crop border",
+                       description="Per pupil margin (simulator wfs.pupil_margin_px) and engine crop border "
+                       "(zero frame inside each crop), per pyramid: the fraction of the photons on the detector and "
+                       "on the engine (noiseless flat frame), and the noise of that geometry's own linear "
+                       "reconstructor at --magnitude (nm rms over the modes, noisy flat frames).")
+    g.add_argument("--sim", default="small", help="simulator config name or TOML path (default small)")
+    g.add_argument("--margins", type=int, nargs="+", default=[2, 3, 4], help="pupil margins, px (default 2 3 4)")
+    g.add_argument("--borders", type=int, nargs="+", default=[2, 1, 0], help="crop borders, px (default 2 1 0)")
+    g.add_argument("--magnitude", type=float, default=10.0, help="guide-star magnitude (default 10)")
+    g.add_argument("--draws", type=int, default=200,
+                   help="noisy frames per case (default 200; 0: light fractions only, no calibration)")
+    g.add_argument("--json", metavar="PATH", help="write the rows (one object per case) here")
+    g.add_argument("--quiet", action="store_true")
     r = sub.add_parser("robustness", help="Strehl under DM misregistration, WFS pupil shift and NCPA, per system",
                        description="Closed loop at one magnitude with one perturbation at a time: DM grid shift "
                        "(actuator pitches) and rotation (degrees), WFS pupil shift on the detector (pixels), and a "
@@ -196,6 +214,29 @@ def _robustness(args: argparse.Namespace) -> int:
     return 0
 
 
+def _geometry(args: argparse.Namespace) -> int:
+    from conftree import ConfigError
+    from rtc.offline.geometry import format_table, measure_geometry
+
+    if args.draws == 1 or args.draws < 0 or min(args.margins) < 0 or min(args.borders) < 0:
+        print("rtc eval geometry: --draws 0 (light only) or >= 2, --margins and --borders >= 0", file=sys.stderr)
+        return 2
+    try:
+        rows = measure_geometry(args.sim, tuple(args.margins), tuple(args.borders), magnitude=args.magnitude,
+                                draws=args.draws, progress=not args.quiet)
+    except (ConfigError, RtcError, ValueError) as exc:
+        print(f"rtc eval geometry: {exc}", file=sys.stderr)
+        return 1
+    print(f"pupil geometry, {args.sim}: fractions of the photons entering the pupil; linear-reconstructor noise at "
+          f"magnitude {args.magnitude:g} ({args.draws} frames; ratio to the first row of the same sensor)")
+    print(format_table(rows))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(rows, indent=1))
+        print(f"wrote {args.json}")
+    return 0
+
+
 def _noise(args: argparse.Namespace) -> int:
     from rtc.offline.closed_loop import SYSTEMS, load_system
     from rtc.offline.datagen import sim_bench
@@ -204,20 +245,28 @@ def _noise(args: argparse.Namespace) -> int:
     if args.draws < 1 or args.noise_draws < 2 or any(r < 0 for r in args.rms):
         print("rtc eval noise: --draws >= 1, --noise-draws >= 2, --rms >= 0", file=sys.stderr)
         return 2
+    from rtc.paths import MODELS_DIR
+
     bench = sim_bench(args.sim, None, 0)
-    names = {"cnn-unmod": "unmod+cnn", "linear-unmod": "unmod+linear", "linear-mod": "mod+linear"}
+    names = {"cnn-unmod": "unmod+cnn", "linear-unmod": "unmod+linear", "linear-mod": "mod+linear",
+             "cnn-faint-unmod": "unmod+cnn-faint"}
+    if not (MODELS_DIR / f"{Path(args.sim).stem}_{SYSTEMS['cnn-faint-unmod'][0]}").exists():
+        names.pop("cnn-faint-unmod")  # no faint-star CNN shipped for this config
     cases = [EvalCase(names[s], load_system(s, args.sim), SYSTEMS[s][1], s) for s in names]
     res = noise_propagation(bench, cases, rms_nm=tuple(args.rms), magnitude=args.magnitude, n_draws=args.draws,
                             n_noise=args.noise_draws, progress=not args.quiet)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "noise.json").write_text(json.dumps(res, indent=1))
-    ref = next(r for r in res["cases"] if r["case"] == "unmod+linear")["noise_nm"]
-    print(f"reconstruction noise (nm rms), {args.sim}, magnitude {args.magnitude:g}; ratio to unmod+linear")
-    print(f"{'working point nm':>17} | " + " | ".join(f"{r['case']:>20}" for r in res["cases"]))
-    for i, rms in enumerate(res["working_point_rms_nm"]):
-        cells = [f"{r['noise_nm'][i]:8.2f} ({r['noise_nm'][i] / max(ref[i], 1e-9):4.2f}x)" for r in res["cases"]]
-        print(f"{rms:17.1f} | " + " | ".join(f"{c:>20}" for c in cells))
+    print(f"reconstruction noise, {args.sim}, magnitude {args.magnitude:g} (nm rms; response = small-signal gain on "
+          "noiseless / noisy frames; referred = noise / noisy response; ratios to unmod+linear)")
+    for key, label in (("noise_nm", "noise"), ("response", "response"), ("response_noisy", "response, noisy"),
+                       ("noise_referred_nm", "referred")):
+        ref = next(r for r in res["cases"] if r["case"] == "unmod+linear")[key]
+        print(f"{label + ', working point nm':>27} | " + " | ".join(f"{r['case']:>20}" for r in res["cases"]))
+        for i, rms in enumerate(res["working_point_rms_nm"]):
+            cells = [f"{r[key][i]:8.3g} ({r[key][i] / max(ref[i], 1e-9):4.2f}x)" for r in res["cases"]]
+            print(f"{rms:27.1f} | " + " | ".join(f"{c:>20}" for c in cells))
     print(f"wrote {out / 'noise.json'}")
     return 0
 
@@ -276,26 +325,36 @@ def _budget(args: argparse.Namespace) -> int:
 
 def _closed_loop(args: argparse.Namespace) -> int:
     from rtc.offline.closed_loop import (
-        SYSTEMS,
+        SYSTEM_NAMES,
         SweepConfig,
+        petal_table,
         plot,
+        plot_petals,
         summarise,
         sweep,
         table,
     )
 
     systems = tuple(s for s in args.systems.split(",") if s)
-    bad = [s for s in systems if s not in SYSTEMS]
+    bad = [s for s in systems if s not in SYSTEM_NAMES]
     try:
         seeing = tuple(tuple(float(v) for v in item.split(":")) for item in args.seeing)
     except ValueError:
         seeing = ((),)
-    if bad or any(len(s) != 2 for s in seeing) or args.frames <= args.settle or args.workers < 1:
-        print(f"rtc eval closed-loop: bad arguments (systems {bad or 'ok'}, --seeing R0:WIND, "
-              "--frames > --settle, --workers >= 1)", file=sys.stderr)
+    try:
+        gains_at = tuple((float(m), tuple(float(g) for g in gs.split(",")))
+                         for m, gs in (item.split(":") for item in args.gains_at))
+    except ValueError:
+        gains_at = ((math.nan, ()),)
+    bad_gains = any(not gs or math.isnan(m) or min(gs) < 0 for m, gs in gains_at)
+    if (bad or any(len(s) not in (2, 3) for s in seeing) or bad_gains or args.frames <= args.settle
+            or args.workers < 1):
+        print(f"rtc eval closed-loop: bad arguments (systems {bad or 'ok'}, --seeing R0:WIND[:LWE], "
+              "--gains-at MAG:G,G,..., --frames > --settle, --workers >= 1)", file=sys.stderr)
         return 2
     cfg = SweepConfig(sim=args.sim, systems=systems, magnitudes=tuple(args.magnitudes), seeing=seeing,
-                      seeds=tuple(args.seeds), gains=tuple(args.gains), high_order_factors=tuple(args.ho_factors),
+                      seeds=tuple(args.seeds), gains=tuple(args.gains), gains_at=gains_at,
+                      high_order_factors=tuple(args.ho_factors),
                       frames=args.frames, settle=args.settle, models_dir=args.models)
     out = Path(args.out)
     try:
@@ -307,12 +366,18 @@ def _closed_loop(args: argparse.Namespace) -> int:
     (out / "closed_loop.json").write_text(json.dumps(rows, indent=1))
     title = (f"Closed loop, {args.sim} config, lockstep 2 kHz, {args.frames} frames ({args.settle} settling), "
              f"seeds {', '.join(map(str, args.seeds))}")
+    petals = any("petal_rms_nm_mean" in r for r in rows)
     try:
         plot(rows, out / "strehl_vs_magnitude.png", title)
         figure = f" and {out / 'strehl_vs_magnitude.png'}"
+        if petals:
+            plot_petals(rows, out / "petals.png", title + ", ELT-toy petals")
+            figure += f" and {out / 'petals.png'}"
     except ImportError:
         figure = " (no PNG: matplotlib not installed)"
     print(table(rows))
+    if petals:
+        print(petal_table(rows))
     print(f"wrote {out / 'closed_loop.json'}{figure}")
     return 0
 
@@ -400,6 +465,8 @@ def main(argv: list[str] | None = None) -> int:
         return _noise(args)
     if args.what == "robustness":
         return _robustness(args)
+    if args.what == "geometry":
+        return _geometry(args)
     return 2
 
 

@@ -48,6 +48,19 @@ class EngineConfig:
     threads: int = field(default=1, metadata=bounds(0, 256))  # ONNX Runtime intra-op threads; 0: its default
     warmup_runs: int = field(default=20, metadata=bounds(0, 10000))
     swap_atol: float = field(default=1e-2, metadata=bounds(0.0, 1e6))  # nm, reference-output check on swap
+    # Bright/faint pair (rtc/daemon/fluxswitch.py): below this mean frame flux (raw units after the dark, over
+    # the engine's pixels; `rtc ctl status` shows it) the loop runs faint_path, a model with the same input,
+    # basis, sensor and preprocessing; back above faint_below_flux * (1 + faint_hysteresis). '' / 0: off.
+    faint_path: str = ""
+    faint_below_flux: float = field(default=0.0, metadata=bounds(0.0, 1e15))
+    faint_hysteresis: float = field(default=0.3, metadata=bounds(0.0, 10.0))
+
+    def __post_init__(self) -> None:
+        if bool(self.faint_path) != (self.faint_below_flux > 0):
+            key = "faint_below_flux" if self.faint_path else "faint_path"
+            raise conftree.ConfigError(f"engine.{key}: engine.faint_path and engine.faint_below_flux go together "
+                                       f"(got faint_path={self.faint_path!r}, faint_below_flux="
+                                       f"{self.faint_below_flux})")
 
 
 @dataclass(frozen=True)
@@ -196,9 +209,9 @@ def resolve_path(cfg: LoopConfig, p: str) -> Path:
     return q
 
 
-PATH_KEYS = (("engine", "path"), ("dm", "m2c"), ("controller", "factors"), ("preprocess", "reference"),
-             ("preprocess", "dark"), ("safety", "fallback_engine"), ("control", "curve_secret_key_file"),
-             ("control", "curve_authorized_keys_dir"))
+PATH_KEYS = (("engine", "path"), ("engine", "faint_path"), ("dm", "m2c"), ("controller", "factors"),
+             ("preprocess", "reference"), ("preprocess", "dark"), ("safety", "fallback_engine"),
+             ("control", "curve_secret_key_file"), ("control", "curve_authorized_keys_dir"))
 """The file-path keys of a loop config (section, key)."""
 
 

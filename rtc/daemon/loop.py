@@ -46,6 +46,7 @@ from rtc.daemon.config import LoopConfig, resolve_path
 from rtc.daemon.controller import ModalController
 from rtc.daemon.dmcomb import load_m2c
 from rtc.daemon.fastpath import ZeroCopyReader, clock_ns, sq_norm, stage_times_us
+from rtc.daemon.fluxswitch import FluxSwitch
 from rtc.daemon.hotpath import step_trimmed
 from rtc.daemon.loop_api import LoopApi
 from rtc.daemon.loopstreams import HEALTH_PERIOD_S, LoopStreams
@@ -150,6 +151,10 @@ class RtcLoop(LoopApi):
         self._pending: collections.deque = collections.deque()
         self._next_engine = None  # (engine, preprocessor, label): the one atomic hand-over reference
         self.engine_label = str(cfg.engine.path) or "given"
+        self.flux_switch: FluxSwitch | None = None
+        self._pair = None  # ((bright engine, None, label), (faint engine, None, label)): one preprocessor for both
+        if cfg.engine.faint_path:
+            self._load_faint_pair()
         self.last_trip: str = ""
         self.last_cnt0 = -1
         self.stop_requested = False
@@ -172,6 +177,42 @@ class RtcLoop(LoopApi):
         if not path:
             raise DaemonConfigError("engine.path: required (an .onnx CNN or a .npz linear reconstructor)")
         return open_engine(self.cfg, path)
+
+    def _load_faint_pair(self) -> None:
+        cfg = self.cfg
+        label = f"engine.faint_path {cfg.engine.faint_path!r}"
+        faint = self._load_engine(cfg.engine.faint_path)
+        self._check_model(faint, label)
+        mine, theirs = (getattr(e.metadata, "preprocess", None) for e in (self.engine, faint))
+        if self.raw_mode and (mine is None or theirs is None or mine.to_dict() != theirs.to_dict()):
+            # one preprocessor serves both: a switch changes the engine only, and run-time overrides hold
+            raise DaemonConfigError(f"{label}: its preprocessing (reference, image_norm, crops, border) differs "
+                                    f"from engine.path's; a bright/faint pair must share it")
+        self.flux_switch = FluxSwitch(cfg.engine.faint_below_flux, cfg.engine.faint_hysteresis)
+        self._pair = ((self.engine, None, self.engine_label), (faint, None, f"faint {cfg.engine.faint_path}"))
+
+    def _check_flux(self) -> None:
+        """Bright/faint switch on the mean flux since the last look (loop thread, after a frame's writes)."""
+        pre = self.pre
+        if pre is None:
+            return
+        flux_sum, frames = pre.flux_sum, pre.flux_frames
+        pre.flux_sum, pre.flux_frames = 0.0, 0
+        bright, faint = self._pair
+        if self.engine is not bright[0] and self.engine is not faint[0]:
+            return  # a swap or the fallback took over: the pair stands down
+        if self._next_engine is not None:
+            return  # a swap is pending: it wins
+        go_faint = self.flux_switch.decide(flux_sum, frames)
+        if go_faint is None:
+            return
+        nxt = faint if go_faint else bright
+        if self.engine is not nxt[0]:
+            log.info("mean flux %.4g per frame %s %.4g: switching to %s", self.flux_switch.mean_flux,
+                     "below" if go_faint else "above",
+                     self.flux_switch.below if go_faint else self.flux_switch.above, nxt[2])
+            self.emit("event", kind="flux_switch", engine=nxt[2], mean_flux=self.flux_switch.mean_flux)
+            self._next_engine = nxt
 
     def _check_model(self, engine, label: str) -> dict:
         try:
@@ -389,6 +430,8 @@ class RtcLoop(LoopApi):
     # ------------------------------------------------------------------ streams: health, a lost input
     def _check_streams(self, now: int) -> None:
         self._next_health_ns = now + int(HEALTH_PERIOD_S * 1e9)
+        if self.flux_switch is not None:
+            self._check_flux()
         if self.io.check_outputs():
             self.emit("event", kind="streams_reopened")
 

@@ -192,6 +192,7 @@ class LoopApi:
             "latency_us": st.stages["total"].as_dict(), "last_trip": self.last_trip,
             "trips": self.safety.trip_count, "safety": self.safety.enabled,
             "limit_hits_total": int(ctl.limit_hits.sum()),
+            "flux_switch": None if self.flux_switch is None else self.flux_switch.state(),
         }
 
     def telemetry(self) -> dict:

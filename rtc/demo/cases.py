@@ -84,8 +84,9 @@ def make_case(config: str, system: System, *, models: Path | None = None, engine
               gain: float | None = None, same_numerics: bool = False) -> Case:
     """The case of ``system`` on ``config``, validated against its shipped loop config.
 
-    ``models``: take the shipped configs' model files (engine, M2C, fallback engine) by name from this folder
-    instead (a training run's ship folder); ``engine``: this engine file instead; ``gain``: this integrator gain.
+    ``models``: take the shipped configs' model files (engine, M2C, fallback engine, the faint-star engine of a
+    bright/faint pair, which is dropped when the folder lacks it) by name from this folder instead (a training
+    run's ship folder); ``engine``: this engine file instead (no pair); ``gain``: this integrator gain.
     ``same_numerics`` (record/HIL): pin ``engine.precision`` to fp32 where "auto" would choose between the fp32
     file and its int8 sibling by a timing measurement at load, which two daemons (the recording one and the
     replay's) can decide differently.
@@ -111,8 +112,13 @@ def make_case(config: str, system: System, *, models: Path | None = None, engine
                 name = getattr(getattr(base, section), key)
                 if name:
                     settings.setdefault(section, {})[key] = str(Path(models).resolve() / Path(name).name)
-        if engine is not None:
-            settings.setdefault("engine", {})["path"] = str(Path(engine).resolve())
+            if base.engine.faint_path:  # the bright/faint pair: its faint model from the folder, or no pair
+                faint = Path(models).resolve() / Path(base.engine.faint_path).name
+                settings.setdefault("engine", {}).update(
+                    {"faint_path": str(faint)} if faint.is_file() else {"faint_path": "", "faint_below_flux": 0.0})
+        if engine is not None:  # one engine asked for: no bright/faint switching away from it
+            settings.setdefault("engine", {}).update({"path": str(Path(engine).resolve()), "faint_path": "",
+                                                      "faint_below_flux": 0.0})
         if gain is not None:
             settings["controller"]["gain"] = float(gain)
         cfg = load_loop_config(shipped, settings)

@@ -73,12 +73,15 @@ class SimBackend:
     ----------
     bench : sim_hw.SimBench
     modulated : bool
+    border : int
+        Zero frame inside each engine crop, pixels (the default preprocessing of :func:`calibrate`).
     """
 
-    def __init__(self, bench: Any, modulated: bool) -> None:
+    def __init__(self, bench: Any, modulated: bool, border: int = 2) -> None:
         from rtc.offline.sensing import SimSensor
 
-        self.sensor = SimSensor(bench, modulated)
+        self.sensor = SimSensor(bench, modulated, border=border)
+        self.border = int(border)
         self.modulated = bool(modulated)
         self.n_modes = self.sensor.n_modes
         cfg = getattr(bench, "cfg", None)
@@ -239,7 +242,8 @@ def calibrate(
         amplitude_nm = default_amplitude_nm(bool(modulated), backend.wavelength_nm)
     if preprocess is None:
         ref = np.asarray(backend.reference_frame(), dtype=np.float32)
-        preprocess = make_preprocess_params(ref, ref.shape[0] // 2, image_norm=image_norm)
+        preprocess = make_preprocess_params(ref, ref.shape[0] // 2, image_norm=image_norm,
+                                            border=getattr(backend, "border", 2))
     im = measure_interaction_matrix(backend, Preprocessor(preprocess), amplitude_nm, progress=progress)
     cm, s, n_kept = control_matrix(im, cutoff)
     log.info("calibrated %d modes: kept %d singular values (cutoff %.1e, condition %.3g)",

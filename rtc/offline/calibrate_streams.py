@@ -49,7 +49,8 @@ class StreamsBackend:
 
     def __init__(self, dm_stream: str, camera_stream: str, m2c: np.ndarray, *, flat: np.ndarray | None = None,
                  wavelength_nm: float = 875.0, settle_frames: int = 2, average_frames: int = 4,
-                 timeout_s: float = 2.0, modulated: bool | None = None) -> None:
+                 timeout_s: float = 2.0, modulated: bool | None = None, border: int = 2) -> None:
+        self.border = int(border)  # zero frame inside each engine crop (the default preprocessing of calibrate)
         self.m2c = np.asarray(m2c, dtype=np.float64)
         self.n_modes = int(self.m2c.shape[1])
         self.wavelength_nm = float(wavelength_nm)

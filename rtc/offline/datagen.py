@@ -90,6 +90,9 @@ class DatagenConfig:
     """Range (cycles/pupil, log-uniform) of the rejection corner kc: loop bandwidth / (wind speed / D)."""
     modulated: bool = False
     """Sense with the modulated pyramid instead (default: the unmodulated one the CNN is for)."""
+    border_px: int = field(default=2, metadata=bounds(0, 64))
+    """Zero frame inside each engine crop, pixels (MagAO-X's ``zeroPad`` = 2). 0: the engine sees every pixel of
+    its four boxes, including the light the unmodulated pyramid diffracts outside the geometric pupils."""
 
     def __post_init__(self) -> None:
         if self.rms_nm[0] > self.rms_nm[1]:
@@ -224,11 +227,11 @@ def sim_bench(sim: str, sim_overrides: dict | None = None, seed: int = 0) -> Any
 
 
 def _build_drawer(bench_factory: BenchFactory, sim: str, sim_overrides: dict | None, seed: int, modulated: bool,
-                  image_norm: float | None, freqs_cpp: np.ndarray | None = None) -> SampleDrawer:
+                  image_norm: float | None, freqs_cpp: np.ndarray | None = None, border: int = 2) -> SampleDrawer:
     from rtc.offline.sensing import SimSensor
 
     bench = bench_factory(sim, sim_overrides, seed)
-    return SampleDrawer(SimSensor(bench, modulated, image_norm=image_norm), freqs_cpp)
+    return SampleDrawer(SimSensor(bench, modulated, image_norm=image_norm, border=border), freqs_cpp)
 
 
 def _init_worker(bench_factory: BenchFactory, sim: str, sim_overrides: dict | None, cfg_dict: dict,
@@ -236,7 +239,7 @@ def _init_worker(bench_factory: BenchFactory, sim: str, sim_overrides: dict | No
     cfg = from_dict(DatagenConfig, cfg_dict)
     _WORKER["cfg"] = cfg
     _WORKER["drawer"] = _build_drawer(bench_factory, sim, sim_overrides, cfg.seed, cfg.modulated, image_norm,
-                                      freqs_cpp)
+                                      freqs_cpp, cfg.border_px)
 
 
 def _make_chunk(task: tuple[int, str]) -> tuple[int, int]:
@@ -260,6 +263,8 @@ def _generator_description(sim: str, sim_overrides: dict | None, cfg: DatagenCon
     if not cfg.closed_loop_fraction:  # keep the description (and the dataset hash) of datasets made without it
         for key in ("closed_loop_fraction", "closed_loop_rms_nm", "closed_loop_corner_cpp"):
             data.pop(key)
+    if data.get("border_px") == 2:  # the default before the key existed: same description, same hash
+        data.pop("border_px")
     return {
         "kind": "simulated",
         "sim": str(sim),
@@ -374,7 +379,7 @@ def generate_dataset(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     factory = bench_factory or sim_bench
-    drawer = _build_drawer(factory, sim, sim_overrides, cfg.seed, cfg.modulated, image_norm)
+    drawer = _build_drawer(factory, sim, sim_overrides, cfg.seed, cfg.modulated, image_norm, border=cfg.border_px)
     sensor = drawer.sensor
     description = _generator_description(sim, sim_overrides, cfg, sensor)
     _check_description(out, description, overwrite)

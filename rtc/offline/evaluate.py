@@ -227,12 +227,20 @@ def plot_dynamic_range(result: dict[str, Any], path: Any) -> None:
 
 def noise_propagation(bench: Any, cases: list[EvalCase], *, rms_nm: tuple[float, ...] = (0.0, 20.0, 50.0, 100.0),
                       magnitude: float = 11.0, n_draws: int = 6, n_noise: int = 8, psd_index: float = -2.0,
-                      seed: int = 4321, progress: bool = True) -> dict[str, Any]:
+                      seed: int = 4321, probe_nm: float = 20.0, progress: bool = True) -> dict[str, Any]:
     """Noise in the reconstruction (nm rms) at each working point: the residual the loop sits on (``rms_nm``).
 
     For each draw the engine's noiseless estimate is the reference; ``n_noise`` camera-noise realisations at
     ``magnitude`` give the spread ``sqrt(mean ||a_noisy - a_noiseless||^2)``. A linear reconstructor propagates
     the same noise at every working point; a CNN's gain, hence its noise, can change with the residual.
+
+    The **response** is the reconstructor's small-signal gain there: a push-pull probe ``±d`` (random modes,
+    ``probe_nm`` rms) on top of the working point, ``(a(x+d) - a(x-d)) . d / (2 |d|^2)``, noiseless
+    (``response``) and averaged over the ``n_noise`` noisy exposures, each pair of frames drawn with the same camera
+    seed (``response_noisy``: a nonlinear estimator can pass a clean probe and still shrink a noisy frame, which
+    it can tell from the frame itself). An estimator that damps its output has less noise *and* less response;
+    the loop gain makes up the response, so the noise the loop feels is ``noise / response_noisy``
+    (``noise_referred_nm``): that is the fair comparison.
     """
     from engines.preprocess import Preprocessor
     from rtc.offline.datagen import SampleDrawer
@@ -241,18 +249,26 @@ def noise_propagation(bench: Any, cases: list[EvalCase], *, rms_nm: tuple[float,
     sensors = {m: SimSensor(bench, m) for m in {c.modulated for c in cases}}
     drawer = SampleDrawer(next(iter(sensors.values())))
     pres = {c.name: Preprocessor(c.engine.metadata.preprocess) for c in cases}
-    x = np.empty((n_noise + 1, *drawer.sensor.input_shape), np.float32)
+    x = np.empty((3 * n_noise + 3, *drawer.sensor.input_shape), np.float32)
     noise = np.zeros((len(cases), len(rms_nm)))
+    response = np.zeros((len(cases), len(rms_nm)))
+    response_noisy = np.zeros((len(cases), len(rms_nm)))
     bar = Progress(len(rms_nm) * n_draws * len(sensors), "noise propagation", "draws", enabled=progress)
     for i, rms in enumerate(rms_nm):
         for j in range(n_draws):
             rng = np.random.default_rng([seed, i, j])
             a = (power_law_coefficients(rng, drawer.freqs_cpp, np.array([max(rms, 1e-3)]),
                                         np.array([psd_index]))[0] * (rms > 0)).astype(np.float32)
+            d = np.random.default_rng([seed, i, j, 0x50]).standard_normal(a.size)
+            d = (d * probe_nm / np.sqrt(np.mean(d**2) * a.size)).astype(np.float32)  # |d| = probe_nm (orthonormal)
             for modulated, sensor in sensors.items():
                 raws = [sensor.raw_frame(a, math.nan, rng)]
                 raws += [sensor.raw_frame(a, magnitude, np.random.default_rng([seed, i, j, k + 1]))
                          for k in range(n_noise)]
+                raws += [sensor.raw_frame(a + d, math.nan, rng), sensor.raw_frame(a - d, math.nan, rng)]
+                for k in range(n_noise):  # the probe on noisy frames, +d and -d with the same camera seed
+                    raws += [sensor.raw_frame(a + sign * d, magnitude, np.random.default_rng([seed, i, j, k + 1]))
+                             for sign in (1, -1)]
                 bar.update(1)
                 for ic, c in enumerate(cases):
                     if c.modulated != modulated:
@@ -260,10 +276,19 @@ def noise_propagation(bench: Any, cases: list[EvalCase], *, rms_nm: tuple[float,
                     for k, raw in enumerate(raws):
                         pres[c.name].run(raw, out=x[k])
                     est = _engine_batch(c.engine, x).astype(np.float64)
-                    noise[ic, i] += np.mean(np.sum((est[1:] - est[0]) ** 2, axis=1)) / n_draws
+                    noisy = est[1:n_noise + 1]
+                    noise[ic, i] += np.mean(np.sum((noisy - est[0]) ** 2, axis=1)) / n_draws
+                    plus, minus = est[n_noise + 1], est[n_noise + 2]
+                    response[ic, i] += float((plus - minus) @ d) / (2 * float(d @ d)) / n_draws
+                    pairs = est[n_noise + 3:].reshape(n_noise, 2, -1)
+                    response_noisy[ic, i] += float(np.mean((pairs[:, 0] - pairs[:, 1]) @ d)) / (2 * float(d @ d)) \
+                        / n_draws
     bar.close()
     rows = [{"case": c.name, "sensor": "modulated" if c.modulated else "unmodulated",
-             "noise_nm": np.sqrt(noise[ic]).round(2).tolist()} for ic, c in enumerate(cases)]
-    return {"metric": "sqrt(mean ||a_noisy - a_noiseless||^2), nm", "working_point_rms_nm": list(rms_nm),
-            "magnitude": magnitude, "n_draws": n_draws, "n_noise": n_noise, "psd_index": psd_index, "seed": seed,
-            "cases": rows}
+             "noise_nm": np.sqrt(noise[ic]).round(2).tolist(), "response": response[ic].round(4).tolist(),
+             "response_noisy": response_noisy[ic].round(4).tolist(),
+             "noise_referred_nm": (np.sqrt(noise[ic]) / np.maximum(response_noisy[ic], 1e-6)).round(2).tolist()}
+            for ic, c in enumerate(cases)]
+    return {"metric": "sqrt(mean ||a_noisy - a_noiseless||^2), nm; response(_noisy): small-signal gain on "
+            "noiseless (noisy) frames; referred: noise / response_noisy", "working_point_rms_nm": list(rms_nm), "magnitude": magnitude, "n_draws": n_draws,
+            "n_noise": n_noise, "psd_index": psd_index, "seed": seed, "probe_nm": probe_nm, "cases": rows}

@@ -52,7 +52,7 @@ class RobustnessConfig:
     """What ``rtc eval robustness`` runs (empty ``gains``: :data:`BEST_GAINS`)."""
 
     sim: str = "small"
-    systems: tuple[str, ...] = tuple(SYSTEMS)
+    systems: tuple[str, ...] = ("cnn-unmod", "linear-mod", "linear-unmod")
     magnitude: float = 8.0
     seeds: tuple[int, ...] = (1,)
     gains: tuple[float, ...] = ()
@@ -103,7 +103,10 @@ class RobustnessConfig:
         if self.magnitude not in table:
             raise ValueError(f"no best gain known for sim {self.sim!r} at magnitude {self.magnitude:g} "
                              f"(known: {sorted(table) or 'none'}); give --gains")
-        return (table[self.magnitude][list(SYSTEMS).index(system)],)
+        order = ("cnn-unmod", "linear-mod", "linear-unmod")  # the columns of BEST_GAINS
+        if system not in order:
+            raise ValueError(f"no best gain known for {system!r}; give --gains")
+        return (table[self.magnitude][order.index(system)],)
 
 
 @dataclass(frozen=True)

@@ -50,7 +50,8 @@ def valid_pixel_mask(frame_shape: tuple[int, int], pupil_px: int, border: int = 
 
 
 def make_preprocess_params(
-    reference_raw: np.ndarray, pupil_px: int, image_norm: float | None = None, dark: np.ndarray | None = None
+    reference_raw: np.ndarray, pupil_px: int, image_norm: float | None = None, dark: np.ndarray | None = None,
+    border: int = 2,
 ) -> PreprocessParams:
     """Preprocessing constants from a noiseless flat-wavefront frame (the simulator's reference).
 
@@ -64,18 +65,20 @@ def make_preprocess_params(
         Input scale; default :func:`default_image_norm`.
     dark : ndarray, optional
         Dark frame subtracted before normalisation (None for the simulator).
+    border : int
+        Zero frame inside each crop, pixels (MagAO-X ``zeroPad`` = 2; 0: the engine sees every pixel).
 
     Returns
     -------
     PreprocessParams
     """
     reference_raw = np.asarray(reference_raw, dtype=np.float32)
-    mask = valid_pixel_mask(reference_raw.shape, pupil_px)
+    mask = valid_pixel_mask(reference_raw.shape, pupil_px, border)
     reference = normalise_reference(reference_raw, mask=mask, dark=dark)
     if image_norm is None:
         image_norm = default_image_norm(reference, mask)
     return PreprocessParams(frame_shape=reference_raw.shape, pupil_box=pupil_px, reference=reference,
-                            image_norm=float(image_norm), dark=dark, mask=mask)
+                            image_norm=float(image_norm), dark=dark, mask=mask, border=int(border))
 
 
 def basis_id_of(bench: Any, sim: str = "custom") -> str:
@@ -102,9 +105,11 @@ class SimSensor:
         Which pyramid.
     image_norm : float, optional
         Passed to :func:`make_preprocess_params`.
+    border : int
+        Zero frame inside each crop (pixels), passed to :func:`make_preprocess_params`.
     """
 
-    def __init__(self, bench: Any, modulated: bool, image_norm: float | None = None) -> None:
+    def __init__(self, bench: Any, modulated: bool, image_norm: float | None = None, border: int = 2) -> None:
         self.bench = bench
         self.modulated = bool(modulated)
         self.wfs = bench.wfs(self.modulated)
@@ -115,7 +120,7 @@ class SimSensor:
         if not self.reference_flux > 0:
             raise DatagenError("simulator reference frame has no flux; check the sim config's source/photons")
         self.pupil_px = self.reference_raw.shape[0] // 2
-        self.params = make_preprocess_params(self.reference_raw, self.pupil_px, image_norm=image_norm)
+        self.params = make_preprocess_params(self.reference_raw, self.pupil_px, image_norm=image_norm, border=border)
         self.preprocessor = Preprocessor(self.params)
         self.input_shape = (4, self.pupil_px, self.pupil_px)
         cfg = getattr(bench, "cfg", None)
@@ -132,6 +137,15 @@ class SimSensor:
         """
         n_ph = self.bench.photons_per_frame(0.0) * 10.0 ** (-0.4 * np.asarray(magnitude, dtype=np.float64))
         return np.sqrt(2.0 * self.n_modes) * self.wavelength_nm / (2 * np.pi * 1.0 * np.sqrt(n_ph))
+
+    def mean_flux(self, magnitude: float) -> float:
+        """Mean flux the daemon's preprocessing sums per frame at ``magnitude`` (photo-electrons over its pixels:
+        the star's light that reaches them plus the camera's dark and CIC background)."""
+        mask = self.params.mask
+        star = float(self.reference_raw[mask].sum()) / self.reference_flux * self.bench.photons_per_frame(magnitude)
+        camera = getattr(self.bench, "camera", None)
+        background = float(getattr(camera, "background_e", 0.0)) if getattr(camera, "model", "") != "noiseless" else 0.0
+        return star + background * int(np.count_nonzero(mask))
 
     def magnitude_for_noise(self, noise_rms_nm: np.ndarray) -> np.ndarray:
         """Inverse of :meth:`noise_rms_nm`: the magnitude at which the noise reaches ``noise_rms_nm``."""

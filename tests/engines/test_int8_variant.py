@@ -194,8 +194,9 @@ def test_rtc_export_int8_of_rewrites_the_shipped_sibling(tmp_path, capsys):
     from engines.variants import relative_errors
 
     assert relative_errors(e8.run_batch(x), e32.run_batch(x)).max() <= report["accuracy_bound_rel"]
-    shipped = json.loads((MODELS_DIR / "small_models.json").read_text())["post_processing"]["int8"]
-    assert shipped["command"] == "rtc export --int8-of engines/models/small_cnn_fp32.onnx"
+    shipped = json.loads((MODELS_DIR / "small_models.json").read_text())  # written by `rtc train` (int8 = true)
+    assert "small_cnn_int8.onnx" in shipped["files"] and shipped["config"]["export"]["int8"] is True
+    assert 0 < shipped["validation"]["export_errors"]["int8_vs_fp32_max"] <= 2e-2
     other = tmp_path / "model.onnx"
     shutil.copy(fp32, other)
     assert main(["--int8-of", str(other)]) == 2  # not X_fp32.onnx: no sibling name

@@ -96,3 +96,22 @@ def test_params_round_trip_through_dict(params):
     np.testing.assert_array_equal(back.mask, params.mask)
     np.testing.assert_array_equal(back.dark, params.dark)
     assert back.origins == params.origins and back.image_norm == params.image_norm
+
+
+@pytest.mark.parametrize("border", [0, 1, 3])
+@pytest.mark.parametrize("origins", [None, ((0, 0), (0, 12), (11, 1), (12, 12))])
+def test_any_border_matches_the_formula_on_grid_and_gather_paths(rng, border, origins):
+    # border 0 (the shipped small models): every crop pixel passes; a slice like out[:, -0:] would zero them all
+    p = 12
+    raw = (rng.random((2 * p, 2 * p)) * 1000 + 1).astype(np.float32)
+    ref = normalise_reference(rng.random(raw.shape) * 100 + 5)
+    prm = PreprocessParams(frame_shape=raw.shape, pupil_box=p, reference=ref, image_norm=30.0, border=border,
+                           quadrant_origins=origins)
+    out = Preprocessor(prm).run(raw, np.full((4, p, p), np.nan, np.float32))
+    img = (raw.astype(np.float64) / raw.sum() - ref) * 30.0
+    want = np.zeros((4, p, p))
+    for c, (y, x) in enumerate(prm.origins):
+        want[c, border:p - border, border:p - border] = img[y + border:y + p - border, x + border:x + p - border]
+    np.testing.assert_allclose(out, want, rtol=1e-5, atol=1e-6 * np.abs(want).max())
+    assert np.count_nonzero(out) == 4 * (p - 2 * border) ** 2
+    assert np.all(out[:, border:p - border, border:p - border] != 0)

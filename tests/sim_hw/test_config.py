@@ -20,6 +20,8 @@ def test_shipped_configs_load_with_the_documented_geometry():
 @pytest.mark.parametrize(("override", "key"), [
     ({"wfs": {"padding_q": 2.0}}, "wfs.padding_q"),
     ({"wfs": {"pupil_box_px": 4}}, "wfs.pupil_box_px"),
+    ({"wfs": {"pupil_margin_px": 11}}, "wfs.pupil_margin_px"),
+    ({"wfs": {"pupil_margin_px": -1}}, "wfs.pupil_margin_px"),
     ({"atmosphere": {"cn2_fractions": [0.5, 0.5]}}, "atmosphere.cn2_fractions"),
     ({"atmosphere": {"r0_m": 0.0}}, "atmosphere.r0_m"),
     ({"atmosphere": {"screen_px": 1000}}, "atmosphere.screen_px"),
@@ -57,3 +59,14 @@ def test_an_empty_config_is_a_bench_that_builds(tmp_path):
     bench = build_bench(cfg)
     assert bench.modes.n_modes == cfg.modes.n_modes == 140
     assert bench.modes.basis_id == "custom-fourier-140-v1"
+
+
+def test_pupil_margin_sets_the_pupil_size_inside_its_box():
+    from sim_hw import build_bench
+
+    assert load_sim_config("small").wfs.n_pupil == (24 - 4) * 2     # the default margin: 2 px
+    cfg = load_sim_config("small", {"wfs": {"pupil_margin_px": 4}})
+    assert cfg.wfs.n_pupil == (24 - 8) * 2
+    mask = build_bench(cfg).valid_pixel_mask()
+    rows, cols = (mask[:24, :24].any(axis=1).nonzero()[0], mask[:24, :24].any(axis=0).nonzero()[0])
+    assert (rows.min(), rows.max(), cols.min(), cols.max()) == (4, 19, 4, 19)   # centred: 4 dark px each side

@@ -9,7 +9,7 @@ import pytest
 
 import conftree
 from rtc.cli import demo as demo_cli
-from rtc.daemon.config import load_loop_config, resolve_path
+from rtc.daemon.config import PATH_KEYS, load_loop_config, resolve_path
 from rtc.demo.cases import (
     LOCKSTEP_TRIGGER_TIMEOUT_S,
     SYSTEMS,
@@ -25,8 +25,9 @@ def _as_run(cfg) -> dict:
     """The config as the daemon sees it: paths resolved, base_dir dropped."""
     d = conftree.to_dict(cfg)
     d.pop("base_dir")
-    for section, key in (("engine", "path"), ("dm", "m2c")):
-        d[section][key] = str(resolve_path(cfg, d[section][key]).resolve())
+    for section, key in PATH_KEYS:
+        if d[section].get(key):
+            d[section][key] = str(resolve_path(cfg, d[section][key]).resolve())
     return d
 
 
@@ -61,8 +62,16 @@ def test_models_engine_and_gain_overrides_go_where_they_say(tmp_path):
     assert case.settings["dm"] == {"m2c": str(case.m2c_path)}
     assert case.settings["controller"]["gain"] == 0.3
     eng = tmp_path / "small_linear_mod.npz"
-    case = make_case("small", SYSTEMS["cnn"], engine=eng)
-    assert case.engine_path == eng.resolve() and case.settings["engine"] == {"path": str(eng.resolve())}
+    case = make_case("small", SYSTEMS["cnn"], engine=eng)   # one engine asked for: the bright/faint pair is off
+    assert case.engine_path == eng.resolve()
+    assert case.settings["engine"] == {"path": str(eng.resolve()), "faint_path": "", "faint_below_flux": 0.0}
+    for p in (MODELS_DIR / "small_cnn_fp32.onnx", MODELS_DIR / "small_m2c.npz"):
+        shutil.copy(p, tmp_path / p.name)
+    alone = make_case("small", SYSTEMS["cnn"], models=tmp_path)  # the folder lacks the faint model: no pair
+    assert alone.settings["engine"]["faint_path"] == "" and alone.settings["engine"]["faint_below_flux"] == 0.0
+    shutil.copy(MODELS_DIR / "small_faint_cnn_fp32.onnx", tmp_path / "small_faint_cnn_fp32.onnx")
+    pair = make_case("small", SYSTEMS["cnn"], models=tmp_path)
+    assert pair.settings["engine"]["faint_path"] == str((tmp_path / "small_faint_cnn_fp32.onnx").resolve())
 
 
 def test_a_missing_model_file_or_config_is_named_before_anything_starts(tmp_path):

@@ -84,6 +84,9 @@ def test_calibrate_cli_writes_a_loadable_modulated_engine(tmp_path, monkeypatch)
     assert main(["small", "--modulated", "--out", str(out), "--quiet", "--json", str(tmp_path / "s.json")]) == 0
     eng = load_engine(out)
     assert eng.metadata.extra["sensor"] == "modulated" and eng.n_modes == 12
+    assert eng.metadata.preprocess.border == 2                    # MagAO-X's zeroPad unless told otherwise
+    assert main(["small", "--out", str(tmp_path / "b0.npz"), "--border", "0", "--quiet"]) == 0
+    assert load_engine(tmp_path / "b0.npz").metadata.preprocess.border == 0
     assert main(["small", "--out", str(tmp_path / "x.txt")]) == 2
 
 

@@ -70,3 +70,55 @@ def test_cli_rejects_bad_arguments():
     assert main(["closed-loop", "--systems", "banana"]) == 2
     assert main(["closed-loop", "--seeing", "0.16"]) == 2
     assert main(["closed-loop", "--frames", "10", "--settle", "20"]) == 2
+    assert main(["closed-loop", "--gains-at", "4:x"]) == 2
+    assert main(["closed-loop", "--gains-at", "4"]) == 2
+
+
+def test_gains_at_replaces_the_gain_grid_at_its_magnitudes():
+    from rtc.offline.closed_loop import _specs
+
+    cfg = SweepConfig(systems=("cnn-unmod",), magnitudes=(4.0, 12.0), seeds=(1,), gains=(0.3,),
+                      gains_at=((4.0, (0.7, 0.9)),))
+    assert sorted((s.magnitude, s.gain) for s in _specs(cfg)) == [(4.0, 0.7), (4.0, 0.9), (12.0, 0.3)]
+
+
+def test_the_pair_runs_the_cnn_the_daemons_flux_switch_picks():
+    from rtc.offline.closed_loop import PAIR, pair_member
+
+    # the shipped small_cnn.toml switches to the faint-star CNN below ~magnitude 9.75 (README)
+    assert pair_member("small", 8.0) == "cnn-unmod"
+    assert pair_member("small", 13.0) == "cnn-faint-unmod"
+    rec = run_one(RunSpec(PAIR, 13.0, 0.16, 1.0, seed=1, gain=0.3), SweepConfig(frames=20, settle=5))
+    assert rec["engine"] == "cnn-faint-unmod" and rec["system"] == PAIR
+    with pytest.raises(ValueError, match="faint_path"):
+        pair_member("magaox", 13.0)
+
+
+def test_a_frame_without_flux_is_skipped_and_the_dm_holds():
+    import types
+
+    import numpy as np
+
+    from engines import load_engine
+    from rtc.offline.loopsim import engine_reconstructor
+    from rtc.paths import MODELS_DIR
+
+    rec = engine_reconstructor(load_engine(MODELS_DIR / "small_linear_unmod.npz"))
+    shape = load_engine(MODELS_DIR / "small_linear_unmod.npz").metadata.preprocess.frame_shape
+    assert rec(types.SimpleNamespace(raw=np.zeros(shape, np.float32))) is None
+    assert rec(types.SimpleNamespace(raw=np.ones(shape, np.float32))) is not None
+
+
+def test_the_petal_metric_is_the_rms_of_the_differential_petal_pistons():
+    import numpy as np
+
+    from rtc.offline.loopsim import _petal_weights, petal_rms_nm
+    from sim_hw import build_bench, load_sim_config
+    from sim_hw.pupils import petal_masks
+
+    bench = build_bench(load_sim_config("elt_toy"))
+    w = _petal_weights(bench)
+    p = np.array([30.0, -10.0, 0.0, 50.0, 5.0, -20.0])
+    opd = np.tensordot(p, petal_masks(bench.n, 6.5).astype(np.float32), axes=1) + 7.0   # + a global piston
+    assert petal_rms_nm(opd, w) == pytest.approx(np.sqrt(np.mean((p - p.mean()) ** 2)), rel=1e-5)
+    assert _petal_weights(build_bench(load_sim_config("small"))) is None

@@ -237,3 +237,21 @@ def test_out_of_band_residuals_are_orthogonal_to_the_modes_and_have_the_requeste
     plain = drawer.draw(np.random.default_rng(0), 20, DatagenConfig(noiseless_fraction=1.0))
     np.testing.assert_array_equal(s["y"], plain["y"])  # out-of-band content does not change the targets
     assert not np.array_equal(s["x"], plain["x"])
+
+
+def test_border_px_zero_keeps_every_crop_pixel_and_the_default_keeps_the_old_description(tmp_path):
+    cfg0 = DatagenConfig(n_samples=20, chunk_size=20, seed=3, noiseless_fraction=1.0, border_px=0)
+    m0 = _gen(tmp_path / "b0", cfg0)
+    assert m0["preprocess"]["border"] == 0 and m0["generator"]["data"]["border_px"] == 0
+    m2 = _gen(tmp_path / "b2", DatagenConfig(n_samples=20, chunk_size=20, seed=3, noiseless_fraction=1.0))
+    assert m2["preprocess"]["border"] == 2 and "border_px" not in m2["generator"]["data"]
+    assert m0["hash"] != m2["hash"]
+    # on the small bench the unmodulated pyramid's diffracted light lands in the old zero frame: now signal
+    from rtc.offline.datagen import sim_bench
+
+    sensor = SimSensor(sim_bench("small"), modulated=False, border=0)
+    assert sensor.params.mask.all()   # the flux is normalised over every pixel the engine sees
+    np.testing.assert_allclose(sensor.preprocess(sensor.reference_raw), 0.0, atol=1e-6)
+    coeffs = np.random.default_rng(0).normal(0.0, 5.0, sensor.n_modes)
+    x = sensor.sense(coeffs, math.nan, np.random.default_rng(0))
+    assert np.abs(x[:, :2, :]).max() > 0.1 * np.abs(x).max()

@@ -100,3 +100,31 @@ def test_noise_propagation_of_a_linear_reconstructor_does_not_depend_on_the_work
     assert noise[1] == pytest.approx(noise[0], rel=0.5)  # same noise statistics, different draws
     bright = noise_propagation(bench, cases, rms_nm=(0.0,), magnitude=2.0, n_draws=3, n_noise=6, progress=False)
     assert bright["cases"][0]["noise_nm"][0] < noise[0]  # more photons, less noise
+
+
+def test_response_is_the_small_signal_gain_and_referred_noise_divides_by_it(tmp_path):
+    from rtc.offline.evaluate import noise_propagation
+
+    bench = FakeBench()
+    path = save_calibration(tmp_path / "u.npz", calibrate(SimBackend(bench, False), progress=False),
+                            basis_id="fake-12")
+    plain = load_engine(path)
+
+    class Damped:  # the same reconstructor at half gain: half the noise, half the response, same referred noise
+        def __init__(self, inner):
+            self.inner, self.metadata, self.n_modes, self.input_shape = (inner, inner.metadata, inner.n_modes,
+                                                                          inner.input_shape)
+
+        def run(self, x, out=None):
+            out = self.inner.run(x, out=out)
+            out *= 0.5
+            return out
+
+    cases = [EvalCase("unmod+linear", plain, False, str(path)), EvalCase("damped", Damped(plain), False, "")]
+    res = noise_propagation(bench, cases, rms_nm=(0.0,), magnitude=8.0, n_draws=3, n_noise=6, progress=False)
+    lin, damped = res["cases"]
+    assert lin["response"][0] == pytest.approx(1.0, abs=0.05)          # calibrated: unit gain at the origin
+    assert damped["response"][0] == pytest.approx(0.5 * lin["response"][0], rel=1e-3)
+    assert damped["noise_nm"][0] == pytest.approx(0.5 * lin["noise_nm"][0], rel=1e-3)
+    assert damped["noise_referred_nm"][0] == pytest.approx(lin["noise_referred_nm"][0], rel=1e-3)
+    assert lin["response_noisy"][0] == pytest.approx(lin["response"][0], rel=0.05)   # linear: noise cancels

@@ -148,3 +148,27 @@ def test_rtc_train_under_torchrun_matches_one_process_and_resumes(tmp_path, caps
 
 if __name__ == "__main__":  # the torchrun worker of the test above: `rtc train` with the fake bench
     sys.exit(main(sys.argv[1:], bench_factory=make_fake_bench))
+
+
+@pytest.mark.parametrize("name", ["train_small", "train_small_faint", "train_elt_toy"])
+def test_shipped_training_configs_load_and_match_the_models_they_made(name):
+    import dataclasses
+
+    from rtc.paths import MODELS_DIR
+
+    cfg = load_train_config(DEFAULT_CONFIG.with_name(f"{name}.toml"))
+    record = json.loads((MODELS_DIR / f"{cfg.name}_models.json").read_text())
+    assert f"rtc/configs/{name}.toml" in record["reproduce"]
+    assert record["config"]["data"] == json.loads(json.dumps(dataclasses.asdict(cfg.data)))
+    cnn = load_engine(MODELS_DIR / f"{cfg.name}_cnn_fp32.onnx", provider="cpu", precision="fp32")
+    assert cnn.metadata.preprocess.border == cfg.data.border_px == 0
+    assert cnn.metadata.basis_id.startswith(f"{cfg.sim.name}-")
+
+
+def test_the_bright_and_faint_small_cnns_share_their_preprocessing():
+    from rtc.paths import MODELS_DIR
+
+    bright, faint = (load_engine(MODELS_DIR / f, provider="cpu", precision="fp32")
+                     for f in ("small_cnn_fp32.onnx", "small_faint_cnn_fp32.onnx"))
+    assert bright.metadata.preprocess.to_dict() == faint.metadata.preprocess.to_dict()
+    assert bright.metadata.basis_id == faint.metadata.basis_id
