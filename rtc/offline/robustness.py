@@ -41,7 +41,9 @@ KINDS = {"dm_shift": ("pitch", "DM shift along x (actuator pitch)"), "dm_rotatio
 
 BEST_GAINS = {"small": {4.0: (0.9, 0.9, 0.3), 8.0: (0.7, 0.7, 0.3), 11.0: (0.3, 0.3, 0.3), 12.0: (0.2, 0.2, 0.15),
                         13.0: (0.15, 0.15, 0.15)}}
-"""sim -> magnitude -> best gains (cnn-unmod, linear-mod, linear-unmod) of ``rtc eval closed-loop`` (README)."""
+"""sim -> magnitude -> best gains (cnn-unmod, linear-mod, linear-unmod) of ``rtc eval closed-loop`` with the border-2
+models; the retrained ones' sweep (``docs/benchmarks/closed_loop_small.json``) agrees at magnitudes 8-12 for the two
+systems that close (0.7 / 0.7 at 8; the CNN's best at 4 is now 0.7, at 13 0.1)."""
 
 NCPA_SEED = 0x4E435041
 """Mixed with the run seed so the NCPA map differs from the turbulence."""
