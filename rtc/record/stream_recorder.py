@@ -73,6 +73,7 @@ class StreamRecorder:
         self._chunk_t0 = 0.0
         self._chunk_index = 0
         self.error: BaseException | None = None
+        self.writer_lost = 0  # reads refused since the writer died mid-write (0: the stream is healthy)
         self.write_error = ""  # set once a chunk write failed; later frames are counted, not written
         self._threads = [
             threading.Thread(target=self._guard(self._read_loop), name=f"record-read-{name}", daemon=True),
@@ -109,7 +110,7 @@ class StreamRecorder:
         return run
 
     def _read_loop(self) -> None:
-        from streams import StreamReader
+        from streams import StreamBrokenError, StreamReader
 
         try:
             # every_frame: when we fall behind a stream with a circular buffer, catch up from it in order
@@ -127,6 +128,17 @@ class StreamRecorder:
                 frame = self.reader.read(out=self._scratch if full else self._data[i], timeout=0.1)
             except TimeoutError:
                 continue
+            except StreamBrokenError as exc:
+                # its writer was killed mid-write: keep the reader, whose next frame is the successor's first
+                # write (a restarted daemon takes the stream over and clears the flag); the session goes on
+                if not self.writer_lost:
+                    log.warning("%s: %s; waiting for a new writer", self.name, exc)
+                self.writer_lost += 1
+                time.sleep(0.05)
+                continue
+            if self.writer_lost:
+                log.info("%s: a new writer: recording again", self.name)
+                self.writer_lost = 0
             cnt0 = int(frame.cnt0)
             if self._last_cnt0 is not None and cnt0 > self._last_cnt0 + 1:
                 gap = cnt0 - self._last_cnt0 - 1

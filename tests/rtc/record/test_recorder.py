@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import threading
 import time
 
@@ -196,3 +197,36 @@ def test_bad_settings_are_usage_errors_naming_the_key(shm, tmp_path, capsys):
     assert not (tmp_path / "o2").exists()  # no half-made session left behind
     assert cli.main(["info", str(tmp_path)]) == 1
     assert "not a recorded session" in capsys.readouterr().err
+
+
+def test_a_writer_killed_mid_write_pauses_the_recording_until_its_successor_writes(shm, uid, tmp_path, caplog):
+    import multiprocessing as mp
+    import os
+
+    p = mp.get_context("spawn").Process(target=int)
+    p.start()
+    p.join()
+    s = Stream.create(f"{uid}wk", (8,), np.float32)
+    rec = Recorder(RecorderConfig(streams=(s.name,), out=str(tmp_path / "sess"), queue=16)).start()
+    sr = rec.recorders[0]
+    for k in range(3):
+        s.write(_frame(k, (8,)))
+        _until(lambda: sr.seen == k + 1, what=f"frame {k} seen")
+    owner = (s._md.creatorPID, s._md.ownerPID)
+    s._md.creatorPID = s._md.ownerPID = p.pid   # the writer is dead, its write flag still set: a kill mid-write
+    s._write_pids[:] = p.pid
+    s._md.write = 1
+    with caplog.at_level(logging.WARNING, logger="rtc.record.recorder"):
+        _until(lambda: sr.writer_lost > 0, what="the broken stream noticed")
+    time.sleep(0.3)
+    assert sr.error is None and not rec.stop_event.is_set()      # the session goes on
+    assert any("waiting for a new writer" in r.getMessage() for r in caplog.records)
+    s._md.write = 0                     # the successor takes over and writes
+    s._md.creatorPID, s._md.ownerPID = owner
+    s._write_pids[:] = os.getpid()
+    for k in range(3, 5):
+        s.write(_frame(k, (8,)))
+        _until(lambda: sr.seen == k + 1, what=f"recording again: frame {k}")
+    m = rec.stop()
+    assert m.streams[s.name].frames_written == 5 and sr.writer_lost == 0
+    s.close()
