@@ -238,19 +238,17 @@ def _geometry(args: argparse.Namespace) -> int:
 
 
 def _noise(args: argparse.Namespace) -> int:
-    from rtc.offline.closed_loop import SYSTEMS, load_system
+    from rtc.offline.closed_loop import SYSTEMS, load_system, system_path
     from rtc.offline.datagen import sim_bench
     from rtc.offline.evaluate import EvalCase, noise_propagation
 
     if args.draws < 1 or args.noise_draws < 2 or any(r < 0 for r in args.rms):
         print("rtc eval noise: --draws >= 1, --noise-draws >= 2, --rms >= 0", file=sys.stderr)
         return 2
-    from rtc.paths import MODELS_DIR
-
     bench = sim_bench(args.sim, None, 0)
     names = {"cnn-unmod": "unmod+cnn", "linear-unmod": "unmod+linear", "linear-mod": "mod+linear",
              "cnn-faint-unmod": "unmod+cnn-faint"}
-    if not (MODELS_DIR / f"{Path(args.sim).stem}_{SYSTEMS['cnn-faint-unmod'][0]}").exists():
+    if not system_path("cnn-faint-unmod", args.sim).exists():
         names.pop("cnn-faint-unmod")  # no faint-star CNN shipped for this config
     cases = [EvalCase(names[s], load_system(s, args.sim), SYSTEMS[s][1], s) for s in names]
     res = noise_propagation(bench, cases, rms_nm=tuple(args.rms), magnitude=args.magnitude, n_draws=args.draws,

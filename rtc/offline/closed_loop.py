@@ -31,8 +31,8 @@ import numpy as np
 from conftree import bounds
 from rtc.offline.runs import run_missing
 
-__all__ = ["SYSTEMS", "PAIR", "SYSTEM_NAMES", "pair_member", "SweepConfig", "RunSpec", "run_one", "sweep",
-           "summarise", "table", "plot", "petal_table", "plot_petals"]
+__all__ = ["SYSTEMS", "PAIR", "SYSTEM_NAMES", "BASE_SYSTEMS", "system_path", "load_system", "pair_member",
+           "SweepConfig", "RunSpec", "run_one", "sweep", "summarise", "table", "plot", "petal_table", "plot_petals"]
 
 SYSTEMS = {"cnn-unmod": ("cnn_fp32.onnx", False), "linear-mod": ("linear_mod.npz", True),
            "linear-unmod": ("linear_unmod.npz", False), "cnn-faint-unmod": ("faint_cnn_fp32.onnx", False)}
@@ -42,6 +42,8 @@ PAIR = "cnn-pair-unmod"
 """The bright/faint pair: runs the CNN (``cnn-unmod`` or ``cnn-faint-unmod``) the daemon's flux switch settles on
 at the run's magnitude, with the threshold of the shipped loop config ``rtc/configs/<sim>_cnn.toml``."""
 SYSTEM_NAMES = (*SYSTEMS, PAIR)
+BASE_SYSTEMS = ("cnn-unmod", "linear-mod", "linear-unmod")
+"""The three systems every comparison runs by default (the columns of the README's tables)."""
 
 
 @dataclass(frozen=True)
@@ -49,7 +51,7 @@ class SweepConfig:
     """What ``rtc eval closed-loop`` runs."""
 
     sim: str = "small"
-    systems: tuple[str, ...] = ("cnn-unmod", "linear-mod", "linear-unmod")
+    systems: tuple[str, ...] = BASE_SYSTEMS
     magnitudes: tuple[float, ...] = (4.0, 8.0, 10.0, 12.0, 14.0)
     seeing: tuple[tuple[float, ...], ...] = ((0.16, 1.0),)
     """(r0 at 500 nm in m, wind-speed scale[, low-wind-effect petal piston rms in nm]) tuples (the third value
@@ -102,13 +104,18 @@ def _specs(cfg: SweepConfig) -> list[RunSpec]:
     return out
 
 
+def system_path(system: str, sim: str, models_dir: str = "") -> Path:
+    """The model file of ``system`` for simulator config ``sim`` (shipped models unless ``models_dir``)."""
+    from rtc.paths import MODELS_DIR
+
+    return (Path(models_dir) if models_dir else MODELS_DIR) / f"{Path(sim).stem}_{SYSTEMS[system][0]}"
+
+
 def load_system(system: str, sim: str, models_dir: str = "") -> Any:
     """The engine of ``system`` for simulator config ``sim`` (shipped models unless ``models_dir``)."""
     from engines import load_engine
-    from rtc.paths import MODELS_DIR
 
-    suffix, _ = SYSTEMS[system]
-    path = (Path(models_dir) if models_dir else MODELS_DIR) / f"{Path(sim).stem}_{suffix}"
+    path = system_path(system, sim, models_dir)
     # fp32 pinned: a sweep must not depend on which file the loader finds faster on this machine today
     opts = {"threads": 1, "precision": "fp32"} if path.suffix == ".onnx" else {}
     return load_engine(path, provider="cpu", **opts)

@@ -290,5 +290,6 @@ def noise_propagation(bench: Any, cases: list[EvalCase], *, rms_nm: tuple[float,
              "noise_referred_nm": (np.sqrt(noise[ic]) / np.maximum(response_noisy[ic], 1e-6)).round(2).tolist()}
             for ic, c in enumerate(cases)]
     return {"metric": "sqrt(mean ||a_noisy - a_noiseless||^2), nm; response(_noisy): small-signal gain on "
-            "noiseless (noisy) frames; referred: noise / response_noisy", "working_point_rms_nm": list(rms_nm), "magnitude": magnitude, "n_draws": n_draws,
-            "n_noise": n_noise, "psd_index": psd_index, "seed": seed, "probe_nm": probe_nm, "cases": rows}
+            "noiseless (noisy) frames; referred: noise / response_noisy", "working_point_rms_nm": list(rms_nm),
+            "magnitude": magnitude, "n_draws": n_draws, "n_noise": n_noise, "psd_index": psd_index, "seed": seed,
+            "probe_nm": probe_nm, "cases": rows}

@@ -17,7 +17,6 @@ gaps), so a border that is dark for the modulated sensor is not dark for it.
 
 from __future__ import annotations
 
-import logging
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -25,9 +24,6 @@ from typing import Any
 import numpy as np
 
 __all__ = ["GeometryCase", "format_table", "measure_geometry"]
-
-log = logging.getLogger(__name__)
-
 
 @dataclass(frozen=True)
 class GeometryCase:

@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from rtc.offline.closed_loop import SYSTEMS
+from rtc.offline.closed_loop import BASE_SYSTEMS, SYSTEMS
 from rtc.offline.runs import run_missing
 
 __all__ = ["KINDS", "BEST_GAINS", "RobustnessConfig", "RunSpec", "run_one", "sweep", "choose", "table", "plot"]
@@ -54,7 +54,7 @@ class RobustnessConfig:
     """What ``rtc eval robustness`` runs (empty ``gains``: :data:`BEST_GAINS`)."""
 
     sim: str = "small"
-    systems: tuple[str, ...] = ("cnn-unmod", "linear-mod", "linear-unmod")
+    systems: tuple[str, ...] = BASE_SYSTEMS
     magnitude: float = 8.0
     seeds: tuple[int, ...] = (1,)
     gains: tuple[float, ...] = ()
@@ -105,10 +105,9 @@ class RobustnessConfig:
         if self.magnitude not in table:
             raise ValueError(f"no best gain known for sim {self.sim!r} at magnitude {self.magnitude:g} "
                              f"(known: {sorted(table) or 'none'}); give --gains")
-        order = ("cnn-unmod", "linear-mod", "linear-unmod")  # the columns of BEST_GAINS
-        if system not in order:
+        if system not in BASE_SYSTEMS:  # the columns of BEST_GAINS
             raise ValueError(f"no best gain known for {system!r}; give --gains")
-        return (table[self.magnitude][order.index(system)],)
+        return (table[self.magnitude][BASE_SYSTEMS.index(system)],)
 
 
 @dataclass(frozen=True)

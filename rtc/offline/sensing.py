@@ -144,7 +144,8 @@ class SimSensor:
         mask = self.params.mask
         star = float(self.reference_raw[mask].sum()) / self.reference_flux * self.bench.photons_per_frame(magnitude)
         camera = getattr(self.bench, "camera", None)
-        background = float(getattr(camera, "background_e", 0.0)) if getattr(camera, "model", "") != "noiseless" else 0.0
+        noiseless = getattr(camera, "model", "") == "noiseless"
+        background = 0.0 if noiseless else float(getattr(camera, "background_e", 0.0))
         return star + background * int(np.count_nonzero(mask))
 
     def magnitude_for_noise(self, noise_rms_nm: np.ndarray) -> np.ndarray:

@@ -82,7 +82,8 @@ def _calibrate(cfg: TrainRunConfig, out: Path, params: Any, basis_id: str, facto
     for modulated in (False, True) if cfg.calibration.modulated_baseline else (False,):
         # the unmodulated R must use the training data's constants; the modulated one gets its own reference
         # (with the same zero border: both sensors see the same pixels)
-        res = calibrate(SimBackend(bench, modulated, border=params.border), amplitude_nm=cfg.calibration.amplitude_nm or None,
+        res = calibrate(SimBackend(bench, modulated, border=params.border),
+                        amplitude_nm=cfg.calibration.amplitude_nm or None,
                         cutoff=cfg.calibration.cutoff, preprocess=None if modulated else params,
                         progress=progress, extra={"sim": cfg.sim.name})
         key = "mod" if modulated else "unmod"
