@@ -86,6 +86,12 @@ def _build_parser() -> argparse.ArgumentParser:
                    help="gains tried at one magnitude instead of --gains, e.g. 4:0.7,0.9 14:0.05,0.1")
     c.add_argument("--ho-factors", type=float, nargs="+", default=[1.0, 1.5],
                    help="high-order gain factors tried for linear + modulated (default 1 1.5)")
+    c.add_argument("--controlled", type=float, nargs="+", default=[1.0], metavar="F",
+                   help="fractions of the modes controlled, tried for every system: the first F x n modes "
+                   "(lowest spatial frequencies) keep their gain, the rest get 0 (default 1: all)")
+    c.add_argument("--frame-rates", type=float, nargs="+", default=[0.0], metavar="HZ",
+                   help="WFS frame rates tried for every system (default 0: the sim config's); --frames and "
+                   "--settle stay frame counts")
     c.add_argument("--frames", type=int, default=2000, help="frames per run (default 2000 = 1 s at 2 kHz)")
     c.add_argument("--settle", type=int, default=500, help="frames before the long exposure (default 500)")
     c.add_argument("--models", default="", help="models folder (default engines/models)")
@@ -159,6 +165,12 @@ def _build_parser() -> argparse.ArgumentParser:
     r.add_argument("--og-eps", type=float, default=10.0, help="push-pull probe amplitude, nm (default 10)")
     r.add_argument("--og-maps", type=int, default=8, help="residual maps averaged per estimate (default 8)")
     r.add_argument("--og-noisy", action="store_true", help="probe with noisy camera frames (default noiseless)")
+    r.add_argument("--og-tracking", action="store_true",
+                   help="also run each NCPA case with the optical gains tracked during the run from its own "
+                   "telemetry: a small sinusoidal dither near Nyquist on a few modes, demodulated every window")
+    r.add_argument("--track-probes", type=int, default=10, help="modes dithered (default 10, log-spaced)")
+    r.add_argument("--track-amplitude", type=float, default=5.0, help="dither amplitude per mode, nm (default 5)")
+    r.add_argument("--track-window", type=int, default=400, help="frames per estimate (default 400)")
     r.add_argument("--frames", type=int, default=2000)
     r.add_argument("--settle", type=int, default=500)
     r.add_argument("--models", default="")
@@ -179,6 +191,8 @@ def _robustness(args: argparse.Namespace) -> int:
                            wfs_shift=tuple(args.wfs_shifts), ncpa=tuple(args.ncpa), ncpa_index=args.ncpa_index,
                            og_compensation=args.og_compensation, og_iterations=args.og_iterations,
                            og_eps_nm=args.og_eps, og_maps=args.og_maps, og_noisy=args.og_noisy,
+                           og_tracking=args.og_tracking, track_probes=args.track_probes,
+                           track_amplitude_nm=args.track_amplitude, track_window=args.track_window,
                            frames=args.frames, settle=args.settle, models_dir=args.models)
     problems = cfg.problems() + (["--workers >= 1"] if args.workers < 1 else [])
     if problems:
@@ -201,7 +215,10 @@ def _robustness(args: argparse.Namespace) -> int:
              f"{args.frames} frames ({args.settle} settling), lockstep 2 kHz\n{gains}"
              + (f"\ndashed: NCPA zeropoint × modal optical gain ({args.og_iterations} estimate(s), ±{args.og_eps:g} "
                 f"nm push-pull, {args.og_maps} maps, {'noisy' if args.og_noisy else 'noiseless'} frames)"
-                if args.og_compensation else ""))
+                if args.og_compensation else "")
+             + (f"\ndotted: optical gains tracked in the run ({args.track_probes} modes dithered at "
+                f"{args.track_amplitude:g} nm near Nyquist, {args.track_window}-frame windows)"
+                if args.og_tracking else ""))
     png = Path(args.png) if args.png else out / "robustness.png"
     try:
         plot(rows, png, title)
@@ -269,9 +286,15 @@ def _noise(args: argparse.Namespace) -> int:
     return 0
 
 
+def _rates_text(results: dict) -> str:
+    """The loop rates of a budget's systems, for a title ("the config's rate" where a system kept it)."""
+    rates = sorted({r.get("frame_rate_hz") or 0.0 for r in results.values()})
+    return ", ".join(f"{f:g} Hz" if f else "the config's frame rate" for f in rates)
+
+
 def _budget(args: argparse.Namespace) -> int:
     from rtc.offline.budget import error_budget, plot_transfer_functions
-    from rtc.offline.closed_loop import SYSTEMS, high_order_factors, load_system
+    from rtc.offline.closed_loop import SYSTEMS, load_system, modal_gain_factors
     from sim_hw import build_bench, load_sim_config
 
     systems = [s for s in args.systems.split(",") if s]
@@ -283,23 +306,30 @@ def _budget(args: argparse.Namespace) -> int:
     if args.gains_from:
         for r in json.loads(Path(args.gains_from).read_text()):
             if r["magnitude"] == args.magnitude:
-                chosen[r["system"]] = (r["gain"], r["ho_factor"])
+                chosen[r["system"]] = (r["gain"], r["ho_factor"], r.get("controlled", 1.0),
+                                       r.get("frame_rate_hz", 0.0))
 
-    def factory(noiseless: bool):
-        over = {"photons": {"magnitude": args.magnitude}}
-        if noiseless:
-            over["camera"] = {"model": "noiseless"}
-        return build_bench(load_sim_config(args.sim, over), args.seed)
+    def bench_factory(rate: float):
+        def factory(noiseless: bool):
+            over: dict = {"photons": {"magnitude": args.magnitude}}
+            if noiseless:
+                over["camera"] = {"model": "noiseless"}
+            if rate:
+                over["timing"] = {"frame_rate_hz": rate}
+            return build_bench(load_sim_config(args.sim, over), args.seed)
+        return factory
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     results = {}
     for s in systems:
-        gain, ho = chosen.get(s, (args.gain, 1.0))
+        gain, ho, cut, rate = chosen.get(s, (args.gain, 1.0, 1.0, 0.0))
         engine = load_system(s, args.sim, args.models)
-        print(f"- {s}: gain {gain:g}, high-order factor {ho:g} (3 runs of {args.frames} frames)", file=sys.stderr)
-        results[s] = error_budget(factory, engine, SYSTEMS[s][1], gain=gain, frames=args.frames, settle=args.settle,
-                                  gain_factors=high_order_factors(engine.n_modes, ho))
+        print(f"- {s}: gain {gain:g}, high-order factor {ho:g}, modes controlled {cut:g}"
+              + (f", {rate:g} Hz" if rate else "") + f" (3 runs of {args.frames} frames)", file=sys.stderr)
+        results[s] = error_budget(bench_factory(rate), engine, SYSTEMS[s][1], gain=gain, frames=args.frames,
+                                  settle=args.settle, gain_factors=modal_gain_factors(engine.n_modes, ho, cut))
+        results[s] |= {"gain": gain, "ho_factor": ho, "controlled": cut, "frame_rate_hz": rate or None}
     keys = ("fitting_nm", "servo_lag_nm", "aliasing_reconstruction_nm", "noise_nm", "total_nm", "measured_total_nm",
             "strehl_long")
     print(f"error budget, {args.sim}, magnitude {args.magnitude:g}, seed {args.seed}, nm rms (Strehl at 1.6 µm)")
@@ -314,7 +344,7 @@ def _budget(args: argparse.Namespace) -> int:
     try:
         plot_transfer_functions(results, out / "transfer_functions.png",
                                 f"Transfer functions, {args.sim}, magnitude {args.magnitude:g}, seed {args.seed}, "
-                                f"2 kHz, {args.frames - args.settle} frames")
+                                f"{_rates_text(results)}, {args.frames - args.settle} frames")
     except ImportError:
         pass
     print(f"wrote {out / 'budget.json'}")
@@ -346,13 +376,16 @@ def _closed_loop(args: argparse.Namespace) -> int:
         gains_at = ((math.nan, ()),)
     bad_gains = any(not gs or math.isnan(m) or min(gs) < 0 for m, gs in gains_at)
     if (bad or any(len(s) not in (2, 3) for s in seeing) or bad_gains or args.frames <= args.settle
-            or args.workers < 1):
+            or args.workers < 1 or not all(0.0 < c <= 1.0 for c in args.controlled)
+            or not all(f == 0.0 or 1.0 <= f <= 1e5 for f in args.frame_rates)):
         print(f"rtc eval closed-loop: bad arguments (systems {bad or 'ok'}, --seeing R0:WIND[:LWE], "
-              "--gains-at MAG:G,G,..., --frames > --settle, --workers >= 1)", file=sys.stderr)
+              "--gains-at MAG:G,G,..., --controlled in (0, 1], --frame-rates 0 or 1-1e5 Hz, --frames > --settle, "
+              "--workers >= 1)", file=sys.stderr)
         return 2
     cfg = SweepConfig(sim=args.sim, systems=systems, magnitudes=tuple(args.magnitudes), seeing=seeing,
                       seeds=tuple(args.seeds), gains=tuple(args.gains), gains_at=gains_at,
-                      high_order_factors=tuple(args.ho_factors),
+                      high_order_factors=tuple(args.ho_factors), controlled=tuple(args.controlled),
+                      frame_rates=tuple(args.frame_rates),
                       frames=args.frames, settle=args.settle, models_dir=args.models)
     out = Path(args.out)
     try:
@@ -362,8 +395,14 @@ def _closed_loop(args: argparse.Namespace) -> int:
         return 1
     rows = summarise(runs)
     (out / "closed_loop.json").write_text(json.dumps(rows, indent=1))
-    title = (f"Closed loop, {args.sim} config, lockstep 2 kHz, {args.frames} frames ({args.settle} settling), "
-             f"seeds {', '.join(map(str, args.seeds))}")
+    rates = ", ".join(f"{f:g} Hz" if f else "the config's rate" for f in args.frame_rates)
+    best = ["loop gain"] + ([f"frame rate ({rates})"] if len(args.frame_rates) > 1 else []) + (
+        [f"fraction of modes controlled ({', '.join(f'{c:g}' for c in args.controlled)})"]
+        if len(args.controlled) > 1 else [])
+    title = (f"Closed loop, {args.sim} config, lockstep"
+             + (f" at {rates}" if len(args.frame_rates) == 1 else "")
+             + f", {args.frames} frames ({args.settle} settling), seeds {', '.join(map(str, args.seeds))}\n"
+             f"best per point of: {'; '.join(best)}")
     petals = any("petal_rms_nm_mean" in r for r in rows)
     try:
         plot(rows, out / "strehl_vs_magnitude.png", title)
@@ -373,7 +412,7 @@ def _closed_loop(args: argparse.Namespace) -> int:
             figure += f" and {out / 'petals.png'}"
     except ImportError:
         figure = " (no PNG: matplotlib not installed)"
-    print(table(rows))
+    print(table(rows, show_rate=len(args.frame_rates) > 1))
     if petals:
         print(petal_table(rows))
     print(f"wrote {out / 'closed_loop.json'}{figure}")

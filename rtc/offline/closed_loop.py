@@ -12,7 +12,11 @@ the 3 lambda/D modulated pyramid) and ``linear-unmod``. Every system gets its lo
 ``gains`` (the long-exposure Strehl decides); the linear + modulated baseline also over ``high_order_factors``: a
 per-mode gain factor on the modes above half the DM cut-off, the usual modal gain split of modulated-pyramid
 systems, which also compensates the optical gain that the pyramid loses at high orders under residual
-turbulence (a per-mode gain is exactly an optical-gain compensation of the integrator). A point "closes" when
+turbulence (a per-mode gain is exactly an optical-gain compensation of the integrator). Every system can also be
+run over ``controlled`` fractions: only the first fraction of the modes (lowest spatial frequencies first) is
+controlled, the rest get gain 0 (the number of corrected modes, the other half of a modal gain optimisation: on
+a faint star the high orders cost more noise than they correct), and over ``frame_rates`` (a faint star's loop runs
+slower to collect more photons per frame, at the price of more servo lag). A point "closes" when
 its long-exposure Strehl beats open loop by ``close_factor`` and its residual stays below the open-loop rms.
 
 Results are one JSON file per (system, magnitude, seeing, seed, gain, factor) run under ``out/runs/``, so an
@@ -32,7 +36,9 @@ from conftree import bounds
 from rtc.offline.runs import run_missing
 
 __all__ = ["SYSTEMS", "PAIR", "SYSTEM_NAMES", "BASE_SYSTEMS", "system_path", "load_system", "pair_member",
-           "SweepConfig", "RunSpec", "run_one", "sweep", "summarise", "table", "plot", "petal_table", "plot_petals"]
+           "modal_gain_factors",
+           "SweepConfig", "RunSpec", "run_one", "sweep", "summarise", "table", "plot", "petal_table",
+           "plot_petals"]
 
 SYSTEMS = {"cnn-unmod": ("cnn_fp32.onnx", False), "linear-mod": ("linear_mod.npz", True),
            "linear-unmod": ("linear_unmod.npz", False), "cnn-faint-unmod": ("faint_cnn_fp32.onnx", False)}
@@ -63,6 +69,11 @@ class SweepConfig:
     ones low: one grid for all wastes runs at both ends)."""
     high_order_factors: tuple[float, ...] = (1.0, 1.5)
     """Per-mode gain factor on the upper half of the modes, tried for the linear + modulated baseline only."""
+    controlled: tuple[float, ...] = (1.0,)
+    """Fractions of the modes controlled (the first ones, lowest spatial frequencies), tried for every system."""
+    frame_rates: tuple[float, ...] = (0.0,)
+    """WFS frame rates (Hz) tried for every system; 0: the sim config's (``timing.frame_rate_hz``). ``frames`` and
+    ``settle`` stay frame counts, so a slower loop runs longer in simulated time."""
     leak: float = field(default=0.01, metadata=bounds(0.0, 1.0))
     frames: int = field(default=2000, metadata=bounds(10))
     settle: int = field(default=500, metadata=bounds(0))
@@ -82,12 +93,17 @@ class RunSpec:
     gain: float
     ho_factor: float = 1.0
     lwe_nm: float = 0.0
+    controlled: float = 1.0
+    frame_rate_hz: float = 0.0
 
     @property
     def key(self) -> str:
-        lwe = f"_l{self.lwe_nm:g}" if self.lwe_nm else ""  # absent at 0: the keys of earlier sweeps still resume
+        # all absent at their defaults: the keys of earlier sweeps still resume
+        lwe = f"_l{self.lwe_nm:g}" if self.lwe_nm else ""
+        cut = f"_c{self.controlled:g}" if self.controlled != 1.0 else ""
+        rate = f"_f{self.frame_rate_hz:g}" if self.frame_rate_hz else ""
         return (f"{self.system}_m{self.magnitude:g}_r{self.r0_m:g}_w{self.wind_scale:g}{lwe}_s{self.seed}"
-                f"_g{self.gain:g}_h{self.ho_factor:g}")
+                f"_g{self.gain:g}_h{self.ho_factor:g}{cut}{rate}")
 
 
 def _specs(cfg: SweepConfig) -> list[RunSpec]:
@@ -99,8 +115,8 @@ def _specs(cfg: SweepConfig) -> list[RunSpec]:
                 gains = dict(cfg.gains_at).get(mag, cfg.gains)
                 for seed in cfg.seeds:
                     for gain in gains:
-                        out += [RunSpec(system, mag, r0, wind, seed, gain, h, lwe[0] if lwe else 0.0)
-                                for h in factors]
+                        out += [RunSpec(system, mag, r0, wind, seed, gain, h, lwe[0] if lwe else 0.0, c, f)
+                                for h in factors for c in cfg.controlled for f in cfg.frame_rates]
     return out
 
 
@@ -150,12 +166,16 @@ LABELS = {"cnn-unmod": "CNN (bright-trained) + unmodulated", "linear-mod": "line
           PAIR: "CNN pair, flux switch + unmodulated (runs one of the two CNNs)"}
 
 
-def high_order_factors(n_modes: int, factor: float) -> np.ndarray | None:
-    """Per-mode gain factors: ``factor`` on the upper half of the modes (None when 1)."""
-    if factor == 1.0:
+def modal_gain_factors(n_modes: int, ho_factor: float = 1.0, controlled: float = 1.0) -> np.ndarray | None:
+    """Per-mode gain factors: ``ho_factor`` on the upper half of the modes, 0 on the modes past the first
+    ``controlled`` fraction (at least one mode stays controlled); None when both leave every gain at 1."""
+    if not 0.0 < controlled <= 1.0:
+        raise ValueError(f"controlled fraction {controlled:g}: must be in (0, 1]")
+    if ho_factor == 1.0 and controlled == 1.0:
         return None
     f = np.ones(n_modes, np.float32)
-    f[n_modes // 2:] = factor
+    f[n_modes // 2:] = ho_factor
+    f[max(1, int(round(controlled * n_modes))):] = 0.0
     return f
 
 
@@ -168,14 +188,17 @@ def run_one(spec: RunSpec, cfg: SweepConfig) -> dict[str, Any]:
                  "atmosphere": {"r0_m": spec.r0_m, "wind_scale": spec.wind_scale}}
     if spec.lwe_nm:
         overrides["atmosphere"]["lwe_petal_rms_nm"] = spec.lwe_nm
+    if spec.frame_rate_hz:
+        overrides["timing"] = {"frame_rate_hz": spec.frame_rate_hz}
     bench = build_bench(load_sim_config(cfg.sim, overrides), spec.seed)
     system = pair_member(cfg.sim, spec.magnitude, bench, cfg.models_dir) if spec.system == PAIR else spec.system
     engine = load_system(system, cfg.sim, cfg.models_dir)
     n = engine.n_modes
     res = simulate(bench, SYSTEMS[system][1], engine_reconstructor(engine), n, gain=spec.gain, leak=cfg.leak,
-                   gain_factors=high_order_factors(n, spec.ho_factor), frames=cfg.frames, settle=cfg.settle)
+                   gain_factors=modal_gain_factors(n, spec.ho_factor, spec.controlled), frames=cfg.frames,
+                   settle=cfg.settle)
     return {**asdict(spec), "key": spec.key, "engine": system, **res.summary(), "frames": cfg.frames,
-            "settle": cfg.settle}
+            "settle": cfg.settle, "loop_rate_hz": bench.cfg.timing.frame_rate_hz}
 
 
 def sweep(cfg: SweepConfig, out: str | Path, *, workers: int = 2, progress: bool = True) -> list[dict]:
@@ -189,20 +212,23 @@ def sweep(cfg: SweepConfig, out: str | Path, *, workers: int = 2, progress: bool
 
 
 def summarise(runs: list[dict]) -> list[dict]:
-    """Best gain (and factor) per (system, magnitude, seeing) over seeds: mean and std of the Strehl over seeds."""
+    """Best gain (and factor, controlled fraction) per (system, magnitude, seeing) over seeds: mean and std of the
+    Strehl over seeds."""
     groups: dict[tuple, dict[tuple, list[dict]]] = {}
     for r in runs:
         point = (r["system"], r["magnitude"], r["r0_m"], r["wind_scale"], r.get("lwe_nm", 0.0))
-        groups.setdefault(point, {}).setdefault((r["gain"], r["ho_factor"]), []).append(r)
+        setting = (r["gain"], r["ho_factor"], r.get("controlled", 1.0), r.get("frame_rate_hz", 0.0))
+        groups.setdefault(point, {}).setdefault(setting, []).append(r)
     rows = []
     for (system, mag, r0, wind, lwe), by_gain in sorted(groups.items()):
         def score(item):
             return float(np.mean([r["strehl_long"] for r in item[1]]))
-        (gain, ho), best = max(by_gain.items(), key=score)
+        (gain, ho, cut, rate), best = max(by_gain.items(), key=score)
         le = np.array([r["strehl_long"] for r in best])
         se = np.array([r["strehl_short_median"] for r in best])
         rows.append({"system": system, "magnitude": mag, "r0_m": r0, "wind_scale": wind, "gain": gain,
-                     "ho_factor": ho, "seeds": len(best), "strehl_long_mean": round(float(le.mean()), 4),
+                     "ho_factor": ho, "controlled": cut, "frame_rate_hz": best[0].get("loop_rate_hz", rate),
+                     "seeds": len(best), "strehl_long_mean": round(float(le.mean()), 4),
                      "strehl_long_std": round(float(le.std()), 4), "strehl_short_mean": round(float(se.mean()), 4),
                      "resid_rms_nm_mean": round(float(np.mean([r["resid_rms_nm_median"] for r in best])), 1),
                      "closes": all(r["closes"] for r in best), "engine": best[0].get("engine", system),
@@ -223,27 +249,36 @@ def _conditions_text(r0: float, wind: float, lwe: float) -> str:
     return f"r0 {r0:g} m at 500 nm, wind x{wind:g}" + (f", LWE petal piston {lwe:g} nm rms" if lwe else "")
 
 
-def table(rows: list[dict]) -> str:
-    """Long-exposure Strehl (mean +- std over seeds) per magnitude, one column per system, with the chosen gain."""
+def table(rows: list[dict], show_rate: bool | None = None) -> str:
+    """Long-exposure Strehl (mean +- std over seeds) per magnitude, one column per system, with the chosen gain
+    (and the chosen frame rate where ``show_rate``; default: where the rows chose different ones)."""
     systems = list(dict.fromkeys(r["system"] for r in rows))
     seeing = sorted({_conditions(r) for r in rows})
+    if show_rate is None:
+        show_rate = len({r.get("frame_rate_hz", 0.0) for r in rows}) > 1
+    cut = any(r.get("controlled", 1.0) != 1.0 for r in rows)
+    width = 26 + 6 * cut + 8 * show_rate  # room for "g 0.15,c0.25,1000Hz"
     lines = []
     for cond in seeing:
         sub = [r for r in rows if _conditions(r) == cond]
         mags = sorted({r["magnitude"] for r in sub})
-        lines.append(f"long-exposure Strehl, {_conditions_text(*cond)} (gain[, high-order factor]; "
+        lines.append(f"long-exposure Strehl, {_conditions_text(*cond)} (gain[, high-order factor][, c: "
+                     "fraction of modes controlled][, frame rate where several ran; none: the config's]; "
                      "* = does not close)")
-        lines.append(f"{'mag':>5} | " + " | ".join(f"{s:>26}" for s in systems))
+        lines.append(f"{'mag':>5} | " + " | ".join(f"{s:>{width}}" for s in systems))
         for m in mags:
             cells = []
             for s in systems:
                 r = next((x for x in sub if x["system"] == s and x["magnitude"] == m), None)
                 if r is None:
-                    cells.append(f"{'-':>26}")
+                    cells.append(f"{'-':>{width}}")
                     continue
-                g = f"g {r['gain']:g}" + (f",{r['ho_factor']:g}" if r["ho_factor"] != 1.0 else "")
+                g = (f"g {r['gain']:g}" + (f",{r['ho_factor']:g}" if r["ho_factor"] != 1.0 else "")
+                     + (f",c{r['controlled']:g}" if r.get("controlled", 1.0) != 1.0 else "")
+                     + (f",{r['frame_rate_hz']:g}Hz" if show_rate and r.get("frame_rate_hz") else ""))
                 mark = "" if r["closes"] else "*"
-                cells.append(f"{r['strehl_long_mean']:.3f}+-{r['strehl_long_std']:.3f} {g:>9}{mark:1}".rjust(26))
+                cells.append(f"{r['strehl_long_mean']:.3f}+-{r['strehl_long_std']:.3f} {g:>{width - 17}}{mark:1}"
+                             .rjust(width))
             lines.append(f"{m:5g} | " + " | ".join(cells))
         lines.append("")
     return "\n".join(lines)

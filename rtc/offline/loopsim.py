@@ -110,11 +110,13 @@ def petal_rms_nm(opd_nm: np.ndarray, weights: np.ndarray) -> float:
 def simulate(bench: Any, modulated: bool, reconstruct: Reconstructor, n_modes: int, *, gain: float,
              leak: float = 0.01, gain_factors: np.ndarray | None = None, frames: int = 2000, settle: int = 500,
              record: bool = False, strehl_every: int = 10, zeropoint: np.ndarray | None = None,
-             science_opd_nm: np.ndarray | None = None) -> LoopResult:
+             science_opd_nm: np.ndarray | None = None, tracker: Any = None) -> LoopResult:
     """Run the loop for ``frames`` frames; Strehl and statistics over the frames after ``settle``.
 
     ``zeropoint`` (nm per mode) is the controller's target for the measurement; ``science_opd_nm`` ((N, N) nm) is
-    added to the residual on the science camera only. Both None: the plain loop.
+    added to the residual on the science camera only. Both None: the plain loop. ``tracker``
+    (:class:`rtc.offline.og_tracking.DitherTracker`) adds its dither to every command, is fed the reconstruction
+    and the command, and replaces the zeropoint whenever one of its windows ends.
     """
     from rtc.daemon.controller import ModalController
     from sim_hw.science import residual_rms_nm
@@ -146,7 +148,12 @@ def simulate(bench: Any, modulated: bool, reconstruct: Reconstructor, n_modes: i
             out.skipped_frames += 1
         else:
             ctrl.update(y)
-        tl.submit((m2c @ ctrl.cmd).reshape(n_act, n_act), f.index)
+        cmd = ctrl.cmd
+        if tracker is not None:
+            cmd = cmd + tracker.probe(f.index)
+            if tracker.observe(f.index, y, cmd):
+                ctrl.set("zeropoint", tracker.zeropoint)
+        tl.submit((m2c @ cmd).reshape(n_act, n_act), f.index)
         if not math.isfinite(f.residual_rms_nm) or f.residual_rms_nm > DIVERGED_NM:
             out.diverged = True
             break

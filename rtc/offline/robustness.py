@@ -17,6 +17,9 @@ time, the others nominal; the reconstructors, the modal basis and the M2C stay t
   the modal optical gains measured at that system's working point (:mod:`rtc.offline.optical_gain`:
   ``zeropoint_i = g_i offset_i``, g first at the nominal working point, then re-measured at the one the scaled
   zeropoint reaches, ``og_iterations`` estimates in all); those rows carry ``og_compensation: true`` and the gains.
+  With ``og_tracking`` every NCPA case also runs with the gains tracked during the run from its own telemetry
+  (:mod:`rtc.offline.og_tracking`: a small near-Nyquist dither on a few modes, demodulated every window; the
+  zeropoint starts plain and follows the gains); those rows carry ``og_tracking: true``.
 
 Runs are one JSON each under ``out/runs/`` (resumable); with several gains the best long exposure per case wins.
 """
@@ -33,7 +36,8 @@ import numpy as np
 from rtc.offline.closed_loop import BASE_SYSTEMS, SYSTEMS
 from rtc.offline.runs import run_missing
 
-__all__ = ["KINDS", "BEST_GAINS", "RobustnessConfig", "RunSpec", "run_one", "sweep", "choose", "table", "plot"]
+__all__ = ["KINDS", "BEST_GAINS", "RobustnessConfig", "RunSpec", "run_one", "sweep", "choose", "table", "plot",
+           "og_tracker", "zeropoint_mode"]
 
 KINDS = {"dm_shift": ("pitch", "DM shift along x (actuator pitch)"), "dm_rotation": ("deg", "DM rotation (deg)"),
          "wfs_shift": ("px", "WFS pupil shift along x (detector px)"), "ncpa": ("nm", "NCPA (nm rms)")}
@@ -71,6 +75,11 @@ class RobustnessConfig:
     og_eps_nm: float = 10.0
     og_maps: int = 8
     og_noisy: bool = False
+    og_tracking: bool = False
+    """Also run every NCPA case with the optical gains tracked during the run (modal dithering)."""
+    track_probes: int = 10
+    track_amplitude_nm: float = 5.0
+    track_window: int = 400
     frames: int = 2000
     settle: int = 500
     models_dir: str = ""
@@ -90,6 +99,8 @@ class RobustnessConfig:
             out.append("gains must be > 0")
         if self.og_iterations < 1 or self.og_maps < 1 or not 0 < self.og_eps_nm <= 100:
             out.append("need og_iterations >= 1, og_maps >= 1 and 0 < og_eps_nm <= 100 nm")
+        if self.track_probes < 1 or not 0 < self.track_amplitude_nm <= 100 or self.track_window < 16:
+            out.append("need track_probes >= 1, 0 < track_amplitude_nm <= 100 nm and track_window >= 16 frames")
         if not out:
             try:
                 for s in self.systems:
@@ -119,10 +130,13 @@ class RunSpec:
     gain: float
     og: bool = False
     """NCPA zeropoint scaled by the measured optical gains."""
+    track: bool = False
+    """NCPA zeropoint scaled by the optical gains tracked during the run."""
 
     @property
     def key(self) -> str:
-        return f"{self.system}_{self.kind}{self.value:g}_s{self.seed}_g{self.gain:g}" + ("_og" if self.og else "")
+        return (f"{self.system}_{self.kind}{self.value:g}_s{self.seed}_g{self.gain:g}" + ("_og" if self.og else "")
+                + ("_track" if self.track else ""))
 
 
 def _run_kind(kind: str, value: float) -> tuple[str, float]:
@@ -137,14 +151,28 @@ def _specs(cfg: RobustnessConfig) -> list[RunSpec]:
             for value in getattr(cfg, kind):
                 for seed in cfg.seeds:
                     for gain in cfg.gains_for(system):
-                        for og in _og_variants(cfg, kind):
-                            spec = RunSpec(system, *_run_kind(kind, value), seed, gain, og and value != 0)
+                        for og, track in _og_variants(cfg, kind):
+                            spec = RunSpec(system, *_run_kind(kind, value), seed, gain, og and value != 0,
+                                           track and value != 0)
                             out[spec.key] = spec
+                    if kind == "ncpa" and value != 0:  # offset_reached is measured against the nominal run
+                        for gain in cfg.gains_for(system):
+                            spec = RunSpec(system, "nominal", 0.0, seed, gain)
+                            out.setdefault(spec.key, spec)
     return list(out.values())
 
 
-def _og_variants(cfg: RobustnessConfig, kind: str) -> tuple[bool, ...]:
-    return (False, True) if cfg.og_compensation and kind == "ncpa" else (False,)
+def _og_variants(cfg: RobustnessConfig, kind: str) -> tuple[tuple[bool, bool], ...]:
+    """(measured optical gains, tracked optical gains) variants of a case: plain, then each one asked for."""
+    if kind != "ncpa":
+        return ((False, False),)
+    return (((False, False),) + (((True, False),) if cfg.og_compensation else ())
+            + (((False, True),) if cfg.og_tracking else ()))
+
+
+def zeropoint_mode(row: dict) -> str:
+    """How a row's NCPA zeropoint was set: "plain", "og" (gains measured before closing) or "tracked"."""
+    return "tracked" if row.get("og_tracking") else "og" if row.get("og_compensation") else "plain"
 
 
 def ncpa_map(bench: Any, rms_nm: float, index: float, seed: int) -> np.ndarray:
@@ -177,7 +205,7 @@ def run_one(spec: RunSpec, cfg: RobustnessConfig) -> dict[str, Any]:
     engine = load_system(spec.system, cfg.sim, cfg.models_dir)
     n = engine.n_modes
     modulated, reconstruct = SYSTEMS[spec.system][1], engine_reconstructor(engine)
-    zp = ncpa = None
+    zp = ncpa = tracker = None
     extra: dict[str, Any] = {}
     if spec.kind == "ncpa":
         ncpa = ncpa_map(bench, spec.value, cfg.ncpa_index, spec.seed)
@@ -189,9 +217,16 @@ def run_one(spec: RunSpec, cfg: RobustnessConfig) -> dict[str, Any]:
         if spec.og:
             zp, og = og_zeropoint(bench, modulated, reconstruct, n, zp, spec, cfg)
             extra |= og
+        if spec.track:
+            tracker = og_tracker(bench, n, zp, cfg)
     res = simulate(bench, modulated, reconstruct, n, gain=spec.gain, leak=cfg.leak, frames=cfg.frames,
-                   settle=cfg.settle, zeropoint=zp, science_opd_nm=ncpa, record=True)
+                   settle=cfg.settle, zeropoint=zp, science_opd_nm=ncpa, record=True, tracker=tracker)
     s = res.summary()
+    if tracker is not None:
+        extra |= {"og_mean": round(float(np.mean(tracker.gains)), 4), "og_windows": len(tracker.history),
+                  "og_history": [h["mean_gain"] for h in tracker.history],
+                  "og_gains": [round(float(g), 3) for g in tracker.gains], "og_probed_modes": tracker.modes.tolist(),
+                  "og_track_amplitude_nm": cfg.track_amplitude_nm, "og_track_window": cfg.track_window}
     kept = res.resid_modes[:len(res.resid_rms_nm)]
     # mean WFS-path modal residual: what the offset moved it by, once the nominal run's mean is taken off
     extra["wfs_mean_modes"] = [round(float(v), 3) for v in (kept.mean(axis=0) if len(kept) else np.zeros(n))]
@@ -223,6 +258,15 @@ def og_zeropoint(bench: Any, modulated: bool, reconstruct: Any, n: int, offset: 
     return zp, {**og.summary(), "og_history": history, "og_gains": [round(float(g), 3) for g in og.gains]}
 
 
+def og_tracker(bench: Any, n: int, offset: np.ndarray, cfg: RobustnessConfig) -> Any:
+    """The dither tracker of a run: ``cfg``'s probes on the bench's loop timing, starting from the plain zeropoint."""
+    from rtc.offline.og_tracking import DitherTracker, TrackingConfig
+
+    t = bench.cfg.timing
+    tcfg = TrackingConfig(probes=cfg.track_probes, amplitude_nm=cfg.track_amplitude_nm, window=cfg.track_window)
+    return DitherTracker(n, offset, tcfg, delay_frames=t.loop_delay_frames, substeps=t.substeps)
+
+
 def sweep(cfg: RobustnessConfig, out: str | Path, *, workers: int = 2, progress: bool = True) -> list[dict]:
     """Run every missing case of ``cfg``; returns one record per (system, kind, value, seed), best gain chosen."""
     out = Path(out)
@@ -239,12 +283,15 @@ def choose(cfg: RobustnessConfig, runs: dict[str, dict]) -> list[dict]:
         for kind, (unit, _) in KINDS.items():
             for value in getattr(cfg, kind):
                 for seed in cfg.seeds:
-                    for og in _og_variants(cfg, kind):
-                        cands = [runs[RunSpec(system, *_run_kind(kind, value), seed, g, og and value != 0).key]
+                    for og, track in _og_variants(cfg, kind):
+                        cands = [runs[RunSpec(system, *_run_kind(kind, value), seed, g, og and value != 0,
+                                              track and value != 0).key]
                                  for g in cfg.gains_for(system)]
                         best = _offset_reached(dict(max(cands, key=lambda r: r["strehl_long"])), runs, seed)
                         if cfg.og_compensation:
                             best["og_compensation"] = og
+                        if cfg.og_tracking:
+                            best["og_tracking"] = track
                         rows.append({**best, "kind": kind, "value": float(value), "unit": unit})
     return rows
 
@@ -270,33 +317,34 @@ def _mean(rows: list[dict], key: str) -> float:
 def _groups(rows: list[dict]) -> dict[tuple, list[dict]]:
     g: dict[tuple, list[dict]] = {}
     for r in rows:
-        g.setdefault((r["kind"], r["value"], r["system"], r.get("og_compensation", False)), []).append(r)
+        g.setdefault((r["kind"], r["value"], r["system"], zeropoint_mode(r)), []).append(r)
     return g
 
 
 def _og_range(rows: list[dict]) -> str:
-    """The mean optical gains of compensated rows, as "0.55-0.72" (empty: none measured)."""
+    """The mean optical gains of compensated rows, as "0.55-0.72" (empty: none measured or tracked)."""
     g = [r["og_mean"] for r in rows if "og_mean" in r]
     return "" if not g else f"{min(g):.2f}" + (f"-{max(g):.2f}" if max(g) - min(g) >= 0.005 else "")
 
 
 def table(rows: list[dict]) -> str:
     """Long-exposure Strehl and science-path residual (mean over seeds) per perturbation, one column per system;
-    compensated NCPA rows (``x OG``) add the mean optical gain used."""
+    compensated NCPA rows (``x OG``: gains measured before closing; ``x OG tracked``: tracked during the run) add
+    the mean optical gain used (tracked: at the end of the run)."""
     systems = list(dict.fromkeys(r["system"] for r in rows))
     groups = _groups(rows)
-    og_any = any(r.get("og_compensation") for r in rows)
+    og_any = any(zeropoint_mode(r) != "plain" for r in rows)
     w = 31 if og_any else 24
     lines = [f"{'perturbation':>24} | " + " | ".join(f"{s:>{w}}" for s in systems),
              "(long-exposure Strehl, science-path residual nm; * = does not close, div = diverged"
-             + ("; x OG = NCPA zeropoint scaled by the optical gains g measured at the working point, mean g)"
-                if og_any else ")")]
-    for kind, value, og in dict.fromkeys((r["kind"], r["value"], r.get("og_compensation", False)) for r in rows):
-        if og and value == 0:
+             + ("; x OG = NCPA zeropoint scaled by the optical gains g measured at the working point, x OG tracked "
+                "= by the gains tracked during the run (dither); mean g)" if og_any else ")")]
+    for kind, value, mode in dict.fromkeys((r["kind"], r["value"], zeropoint_mode(r)) for r in rows):
+        if mode != "plain" and value == 0:
             continue     # the nominal run again (it is in the JSON and starts the figure's dashed line)
         cells = []
         for s in systems:
-            sub = groups.get((kind, value, s, og))
+            sub = groups.get((kind, value, s, mode))
             if not sub:
                 cells.append(f"{'-':>{w}}")
                 continue
@@ -305,14 +353,14 @@ def table(rows: list[dict]) -> str:
             g = _og_range(sub)
             cell = f"{_mean(sub, 'strehl_long'):.3f} {res:7.1f} nm {mark:<3}" + (f" g {g}" if g else "")
             cells.append(cell.rjust(w))
-        name = f"{kind} {value:g} {KINDS[kind][0]}" + (" x OG" if og else "")
+        name = f"{kind} {value:g} {KINDS[kind][0]}" + {"plain": "", "og": " x OG", "tracked": " x OG tracked"}[mode]
         lines.append(f"{name:>24} | " + " | ".join(cells))
     return "\n".join(lines)
 
 
 def plot(rows: list[dict], path: str | Path, title: str) -> None:
     """PNG: long-exposure Strehl against each perturbation (one panel per kind), one line per system (dashed:
-    the NCPA zeropoint scaled by the optical gains)."""
+    the NCPA zeropoint scaled by the optical gains measured before closing; dotted: by the tracked ones)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -326,23 +374,24 @@ def plot(rows: list[dict], path: str | Path, title: str) -> None:
     groups = _groups(rows)
     fig, axes = plt.subplots(1, len(kinds), figsize=(max(3.6 * len(kinds), 5.5), 4.2), squeeze=False)
     for ax, kind in zip(axes[0], kinds):
-        for s, og in dict.fromkeys((r["system"], r.get("og_compensation", False)) for r in rows
-                                   if r["kind"] == kind):
+        for s, mode in dict.fromkeys((r["system"], zeropoint_mode(r)) for r in rows if r["kind"] == kind):
             vals = sorted({r["value"] for r in rows if r["kind"] == kind and r["system"] == s
-                           and r.get("og_compensation", False) == og})
-            sub = [groups[(kind, v, s, og)] for v in vals]
+                           and zeropoint_mode(r) == mode})
+            sub = [groups[(kind, v, s, mode)] for v in vals]
             y = np.array([_mean(g, "strehl_long") for g in sub])
             e = np.array([np.std([r["strehl_long"] for r in g]) for g in sub])
             bad = np.array([not all(r["closes"] for r in g) for g in sub], bool)
             name = short = labels.get(s, s)
-            if og:
+            if mode != "plain":
                 g = _og_range([r for grp in sub for r in grp])
-                name += ", zeropoint × optical gain" + (f" (mean g {g})" if g else "")
-                short += ", zeropoint × optical gain"
-            ax.errorbar(vals, y, yerr=e, color=colours.get(s, "k"), lw=1.3, marker="s" if og else "o", ms=4,
-                        capsize=3, ls="--" if og else "-", label=name)
+                what = ", zeropoint × optical gain" + (" tracked in the run" if mode == "tracked" else "")
+                name += what + (f" (mean g {g})" if g else "")
+                short += what
+            marker, ls = {"plain": ("o", "-"), "og": ("s", "--"), "tracked": ("^", ":")}[mode]
+            ax.errorbar(vals, y, yerr=e, color=colours.get(s, "k"), lw=1.3, marker=marker, ms=4,
+                        capsize=3, ls=ls, label=name)
             if bad.any():
-                ax.plot(np.array(vals)[bad], y[bad], "s" if og else "o", mfc="white", mec=colours.get(s, "k"),
+                ax.plot(np.array(vals)[bad], y[bad], marker, mfc="white", mec=colours.get(s, "k"),
                         ms=7, label=f"{short}: does not close")
         ax.set_xlabel(KINDS[kind][1])
         ax.set_ylim(0, 1)

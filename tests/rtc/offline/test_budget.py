@@ -47,3 +47,21 @@ def test_budget_terms_add_up_to_the_measured_residual(tmp_path_factory, monkeypa
     parts = np.sqrt(r["fitting_nm"] ** 2 + r["servo_lag_nm"] ** 2 + r["aliasing_reconstruction_nm"] ** 2
                     + r["noise_nm"] ** 2)
     assert parts == pytest.approx(r["total_nm"], rel=0.05)
+
+
+def test_cli_takes_gain_modes_and_frame_rate_from_a_sweep(tmp_path, tmp_path_factory, monkeypatch):
+    import json
+
+    from rtc.cli.eval import main
+
+    monkeypatch.setenv("UPWFS_CACHE_DIR", str(tmp_path_factory.getbasetemp() / "upwfs-cache"))
+    sweep = tmp_path / "closed_loop.json"
+    sweep.write_text(json.dumps([{"system": "linear-unmod", "magnitude": 11.0, "gain": 0.3, "ho_factor": 1.0,
+                                  "controlled": 0.5, "frame_rate_hz": 1000.0},
+                                 {"system": "linear-unmod", "magnitude": 8.0, "gain": 0.9, "ho_factor": 1.0}]))
+    out = tmp_path / "b"
+    assert main(["budget", "--systems", "linear-unmod", "--magnitude", "11", "--gains-from", str(sweep),
+                 "--frames", "400", "--settle", "100", "--out", str(out)]) == 0
+    r = json.loads((out / "budget.json").read_text())["systems"]["linear-unmod"]
+    assert (r["gain"], r["controlled"], r["frame_rate_hz"]) == (0.3, 0.5, 1000.0)
+    assert r["total_nm"] > 0 and (out / "transfer_functions.png").stat().st_size > 10000

@@ -44,22 +44,24 @@ def test_sweep_resumes_and_keeps_finished_runs(tmp_path):
     assert again[0]["strehl_long"] == 0.123
 
 
-def _record(system, gain, strehl, seed=1, closes=True, ho=1.0):
+def _record(system, gain, strehl, seed=1, closes=True, ho=1.0, controlled=1.0):
     return {"system": system, "magnitude": 8.0, "r0_m": 0.16, "wind_scale": 1.0, "seed": seed, "gain": gain,
-            "ho_factor": ho, "strehl_long": strehl, "strehl_short_median": strehl, "resid_rms_nm_median": 100.0,
-            "closes": closes}
+            "ho_factor": ho, "controlled": controlled, "strehl_long": strehl, "strehl_short_median": strehl,
+            "resid_rms_nm_median": 100.0, "closes": closes}
 
 
 def test_summary_takes_the_gain_with_the_best_mean_strehl_over_seeds(tmp_path):
     runs = [_record("cnn-unmod", 0.3, 0.6, 1), _record("cnn-unmod", 0.3, 0.62, 2),
             _record("cnn-unmod", 0.5, 0.7, 1), _record("cnn-unmod", 0.5, 0.5, 2),   # mean 0.60 < 0.61
-            _record("linear-mod", 0.5, 0.4, ho=1.0), _record("linear-mod", 0.5, 0.45, ho=1.5, closes=False)]
+            _record("linear-mod", 0.5, 0.4, ho=1.0), _record("linear-mod", 0.5, 0.45, ho=1.5, closes=False),
+            _record("linear-unmod", 0.2, 0.1), _record("linear-unmod", 0.2, 0.2, controlled=0.5)]
     rows = {r["system"]: r for r in summarise(runs)}
     assert rows["cnn-unmod"]["gain"] == 0.3 and rows["cnn-unmod"]["seeds"] == 2
     assert rows["cnn-unmod"]["strehl_long_mean"] == pytest.approx(0.61)
     assert rows["linear-mod"]["ho_factor"] == 1.5 and not rows["linear-mod"]["closes"]
+    assert rows["linear-unmod"]["controlled"] == 0.5 and rows["linear-unmod"]["strehl_long_mean"] == 0.2
     text = table(list(rows.values()))
-    assert "cnn-unmod" in text and "*" in text
+    assert "cnn-unmod" in text and "*" in text and "c0.5" in text
     plot(list(rows.values()), tmp_path / "s.png", "test")
     assert (tmp_path / "s.png").stat().st_size > 5000
 
@@ -72,6 +74,65 @@ def test_cli_rejects_bad_arguments():
     assert main(["closed-loop", "--frames", "10", "--settle", "20"]) == 2
     assert main(["closed-loop", "--gains-at", "4:x"]) == 2
     assert main(["closed-loop", "--gains-at", "4"]) == 2
+    assert main(["closed-loop", "--controlled", "0"]) == 2
+    assert main(["closed-loop", "--controlled", "1.5"]) == 2
+    assert main(["closed-loop", "--frame-rates", "-5"]) == 2
+
+
+def test_modal_gain_factors_cut_the_uncontrolled_modes_and_scale_the_high_orders():
+    import numpy as np
+
+    from rtc.offline.closed_loop import modal_gain_factors
+
+    assert modal_gain_factors(140) is None  # every gain 1: the controller's plain path
+    f = modal_gain_factors(140, 1.0, 0.25)
+    assert np.count_nonzero(f) == 35 and f[:35].min() == 1.0 and f[35:].max() == 0.0
+    f = modal_gain_factors(140, 1.5, 0.75)  # the high-order factor on modes 70-104, nothing past 105
+    assert f[:70].tolist() == [1.0] * 70 and f[70:105].tolist() == [1.5] * 35 and not f[105:].any()
+    assert np.count_nonzero(modal_gain_factors(140, 1.0, 1e-6)) == 1  # one mode always stays controlled
+    with pytest.raises(ValueError, match="controlled"):
+        modal_gain_factors(140, 1.0, 0.0)
+
+
+def test_controlled_fractions_multiply_the_runs_and_keep_old_keys():
+    from rtc.offline.closed_loop import _specs
+
+    cfg = SweepConfig(systems=("cnn-unmod", "linear-mod"), magnitudes=(14.0,), seeds=(1,), gains=(0.3,),
+                      high_order_factors=(1.0,), controlled=(1.0, 0.5))
+    specs = _specs(cfg)
+    assert sorted((s.system, s.controlled) for s in specs) == [("cnn-unmod", 0.5), ("cnn-unmod", 1.0),
+                                                               ("linear-mod", 0.5), ("linear-mod", 1.0)]
+    keys = {s.controlled: s.key for s in specs if s.system == "cnn-unmod"}
+    assert keys[1.0] == "cnn-unmod_m14_r0.16_w1_s1_g0.3_h1"  # the key of sweeps before the option
+    assert keys[0.5].endswith("_c0.5")
+    rated = _specs(SweepConfig(systems=("cnn-unmod",), magnitudes=(14.0,), seeds=(1,), gains=(0.3,),
+                               frame_rates=(0.0, 1000.0)))
+    assert sorted(s.key for s in rated) == ["cnn-unmod_m14_r0.16_w1_s1_g0.3_h1",
+                                            "cnn-unmod_m14_r0.16_w1_s1_g0.3_h1_f1000"]
+
+
+def test_a_frame_rate_override_runs_the_bench_at_that_rate_and_the_summary_keeps_the_best_rate():
+    cfg = SweepConfig(frames=40, settle=10)
+    slow = run_one(RunSpec("linear-mod", 12.0, 0.16, 1.0, seed=1, gain=0.3, frame_rate_hz=1000.0), cfg)
+    fast = run_one(RunSpec("linear-mod", 12.0, 0.16, 1.0, seed=1, gain=0.3), cfg)
+    assert slow["loop_rate_hz"] == 1000.0 and fast["loop_rate_hz"] == 2000.0 and fast["frame_rate_hz"] == 0.0
+    slow["strehl_long"], fast["strehl_long"] = 0.3, 0.2  # the summary must pick the better rate, and say which
+    rows = summarise([slow, fast])
+    assert len(rows) == 1 and rows[0]["frame_rate_hz"] == 1000.0
+    other = summarise([fast | {"system": "linear-unmod"}])  # a table mixing rates names each row's
+    assert "1000Hz" in table(rows + other) and "2000Hz" in table(rows + other)
+
+
+def test_a_loop_controlling_fewer_modes_leaves_the_others_uncorrected():
+    import numpy as np
+
+    cfg = SweepConfig(frames=200, settle=50)
+    full = run_one(RunSpec("linear-mod", 8.0, 0.16, 1.0, seed=1, gain=0.5), cfg)
+    few = run_one(RunSpec("linear-mod", 8.0, 0.16, 1.0, seed=1, gain=0.5, controlled=0.05), cfg)
+    assert few["controlled"] == 0.05 and np.isfinite(few["strehl_long"])
+    # 7 of 140 modes: the loop still closes on the low orders but leaves far more residual than the full loop
+    assert full["resid_rms_nm_median"] < 0.8 * few["resid_rms_nm_median"]
+    assert few["resid_rms_nm_median"] < few["open_loop_rms_nm_median"]
 
 
 def test_gains_at_replaces_the_gain_grid_at_its_magnitudes():
