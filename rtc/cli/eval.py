@@ -121,6 +121,8 @@ def _build_parser() -> argparse.ArgumentParser:
     n.add_argument("--rms", type=float, nargs="+", default=[0.0, 20.0, 50.0, 100.0, 150.0])
     n.add_argument("--draws", type=int, default=6)
     n.add_argument("--noise-draws", type=int, default=8)
+    n.add_argument("--models", default="", help="models folder (default engines/models; a case whose file is "
+                   "missing there is an error, but the faint-star CNN is optional)")
     n.add_argument("--out", default="noise")
     n.add_argument("--quiet", action="store_true")
     g = sub.add_parser("geometry", help="light on the engine and linear noise per pupil margin and crop border",
@@ -255,6 +257,7 @@ def _geometry(args: argparse.Namespace) -> int:
 
 
 def _noise(args: argparse.Namespace) -> int:
+    from engines import EngineError
     from rtc.offline.closed_loop import SYSTEMS, load_system, system_path
     from rtc.offline.datagen import sim_bench
     from rtc.offline.evaluate import EvalCase, noise_propagation
@@ -265,9 +268,13 @@ def _noise(args: argparse.Namespace) -> int:
     bench = sim_bench(args.sim, None, 0)
     names = {"cnn-unmod": "unmod+cnn", "linear-unmod": "unmod+linear", "linear-mod": "mod+linear",
              "cnn-faint-unmod": "unmod+cnn-faint"}
-    if not system_path("cnn-faint-unmod", args.sim).exists():
+    if not system_path("cnn-faint-unmod", args.sim, args.models).exists():
         names.pop("cnn-faint-unmod")  # no faint-star CNN shipped for this config
-    cases = [EvalCase(names[s], load_system(s, args.sim), SYSTEMS[s][1], s) for s in names]
+    try:
+        cases = [EvalCase(names[s], load_system(s, args.sim, args.models), SYSTEMS[s][1], s) for s in names]
+    except (EngineError, RtcError, OSError, ValueError) as exc:
+        print(f"rtc eval noise: {exc}", file=sys.stderr)
+        return 1
     res = noise_propagation(bench, cases, rms_nm=tuple(args.rms), magnitude=args.magnitude, n_draws=args.draws,
                             n_noise=args.noise_draws, progress=not args.quiet)
     out = Path(args.out)

@@ -128,3 +128,22 @@ def test_response_is_the_small_signal_gain_and_referred_noise_divides_by_it(tmp_
     assert damped["noise_nm"][0] == pytest.approx(0.5 * lin["noise_nm"][0], rel=1e-3)
     assert damped["noise_referred_nm"][0] == pytest.approx(lin["noise_referred_nm"][0], rel=1e-3)
     assert lin["response_noisy"][0] == pytest.approx(lin["response"][0], rel=0.05)   # linear: noise cancels
+
+
+def test_cli_noise_reads_another_models_folder_and_names_a_missing_file(tmp_path, tmp_path_factory, monkeypatch,
+                                                                      capsys):
+    from rtc.cli.eval import main
+    from rtc.paths import MODELS_DIR
+
+    monkeypatch.setenv("UPWFS_CACHE_DIR", str(tmp_path_factory.getbasetemp() / "upwfs-cache"))
+    models = tmp_path / "models"
+    models.mkdir()
+    assert main(["noise", "--models", str(models), "--out", str(tmp_path / "n")]) == 1
+    assert "small_cnn_fp32.onnx" in capsys.readouterr().err
+    for name in ("small_cnn_fp32.onnx", "small_linear_mod.npz", "small_linear_unmod.npz"):
+        (models / name).symlink_to(MODELS_DIR / name)
+    assert main(["noise", "--models", str(models), "--rms", "0", "--draws", "1", "--noise-draws", "2",
+                 "--out", str(tmp_path / "n"), "--quiet"]) == 0
+    res = json.loads((tmp_path / "n" / "noise.json").read_text())
+    # no faint-star CNN in that folder: its case is left out, the three others run
+    assert [c["case"] for c in res["cases"]] == ["unmod+cnn", "unmod+linear", "mod+linear"]
