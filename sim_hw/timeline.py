@@ -17,7 +17,13 @@ import numpy as np
 
 from .science import residual_rms_nm
 
-__all__ = ["Timeline", "SimFrame"]
+__all__ = ["Timeline", "SimFrame", "apply_substep"]
+
+
+def apply_substep(from_frame: int, delay_frames: float, substeps: int) -> int:
+    """Sub-step index at which a command computed from frame ``from_frame`` takes effect:
+    ``round((from_frame + 1/2 + delay_frames) substeps)`` (the delay counts from mid-exposure)."""
+    return int(round((from_frame + 0.5 + delay_frames) * substeps))
 
 
 @dataclass(frozen=True)
@@ -88,7 +94,7 @@ class Timeline:
 
     def apply_substep(self, from_frame: int) -> int:
         """Sub-step index at which a command computed from ``from_frame`` takes effect."""
-        return int(round((from_frame + 0.5 + self.delay_frames) * self.substeps))
+        return apply_substep(from_frame, self.delay_frames, self.substeps)
 
     def submit(self, command_um: np.ndarray, from_frame: int | None = None) -> None:
         """Schedule a DM command computed from frame ``from_frame`` (default: the last integrated frame).

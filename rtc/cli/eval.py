@@ -293,10 +293,9 @@ def _noise(args: argparse.Namespace) -> int:
     return 0
 
 
-def _rates_text(results: dict) -> str:
-    """The loop rates of a budget's systems, for a title ("the config's rate" where a system kept it)."""
-    rates = sorted({r.get("frame_rate_hz") or 0.0 for r in results.values()})
-    return ", ".join(f"{f:g} Hz" if f else "the config's frame rate" for f in rates)
+def _rates_text(rates) -> str:
+    """Frame rates for a title, 0 / None read as "the config's rate"."""
+    return ", ".join(f"{f:g} Hz" if f else "the config's rate" for f in rates)
 
 
 def _budget(args: argparse.Namespace) -> int:
@@ -351,7 +350,8 @@ def _budget(args: argparse.Namespace) -> int:
     try:
         plot_transfer_functions(results, out / "transfer_functions.png",
                                 f"Transfer functions, {args.sim}, magnitude {args.magnitude:g}, seed {args.seed}, "
-                                f"{_rates_text(results)}, {args.frames - args.settle} frames")
+                                f"{_rates_text(sorted({r['frame_rate_hz'] or 0.0 for r in results.values()}))}, "
+                                f"{args.frames - args.settle} frames")
     except ImportError:
         pass
     print(f"wrote {out / 'budget.json'}")
@@ -402,7 +402,7 @@ def _closed_loop(args: argparse.Namespace) -> int:
         return 1
     rows = summarise(runs)
     (out / "closed_loop.json").write_text(json.dumps(rows, indent=1))
-    rates = ", ".join(f"{f:g} Hz" if f else "the config's rate" for f in args.frame_rates)
+    rates = _rates_text(args.frame_rates)
     best = ["loop gain"] + ([f"frame rate ({rates})"] if len(args.frame_rates) > 1 else []) + (
         [f"fraction of modes controlled ({', '.join(f'{c:g}' for c in args.controlled)})"]
         if len(args.controlled) > 1 else [])

@@ -212,8 +212,8 @@ def sweep(cfg: SweepConfig, out: str | Path, *, workers: int = 2, progress: bool
 
 
 def summarise(runs: list[dict]) -> list[dict]:
-    """Best gain (and factor, controlled fraction) per (system, magnitude, seeing) over seeds: mean and std of the
-    Strehl over seeds."""
+    """Best gain (and factor, controlled fraction, frame rate) per (system, magnitude, seeing) over seeds: mean and
+    std of the Strehl over seeds."""
     groups: dict[tuple, dict[tuple, list[dict]]] = {}
     for r in runs:
         point = (r["system"], r["magnitude"], r["r0_m"], r["wind_scale"], r.get("lwe_nm", 0.0))

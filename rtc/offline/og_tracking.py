@@ -14,13 +14,13 @@ one (``blend``) and the zeropoint becomes ``clip(g) * offset``.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from conftree import bounds
 from rtc.offline.optical_gain import GAIN_CEIL, GAIN_FLOOR
+from sim_hw.timeline import apply_substep
 
 __all__ = ["TrackingConfig", "DitherTracker", "delay_transfer"]
 
@@ -43,17 +43,14 @@ class TrackingConfig:
 
 
 def delay_transfer(omega: np.ndarray, delay_frames: float, substeps: int) -> np.ndarray:
-    """Command-to-exposure transfer at ``omega`` (rad per frame) of the sim's timing (:class:`sim_hw.timeline.
-    Timeline`): a command from frame ``k`` applies at sub-step ``round((k + 1/2 + d) s)``; exposure ``j`` averages
-    its ``s`` sub-steps, each seeing the newest command applied by then."""
+    """Command-to-exposure transfer at ``omega`` (rad per frame) of the sim's timing: each of exposure 0's
+    ``substeps`` sub-steps sees the newest command applied by then (:func:`sim_hw.timeline.apply_substep`), and the
+    exposure averages them."""
     omega = np.asarray(omega, np.float64)
     lags = []
     for q in range(substeps):
-        sub = q  # exposure j = 0; commands from frames k < 0
-        k = math.floor((sub + 0.5) / substeps - 0.5 - delay_frames)
-        while round((k + 1 + 0.5 + delay_frames) * substeps) <= sub:
-            k += 1
-        while round((k + 0.5 + delay_frames) * substeps) > sub:
+        k = -1  # the newest command from before exposure 0 that applies by sub-step q
+        while apply_substep(k, delay_frames, substeps) > q:
             k -= 1
         lags.append(-k)
     return np.mean([np.exp(-1j * omega * lag) for lag in lags], axis=0)
