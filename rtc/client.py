@@ -413,11 +413,12 @@ class LoopClient:
             raise TypeError(f"loop: on must be True/False or 'on'/'off', got {on!r}")
         return bool(self.call("loop", state=state)["applied"])
 
-    def zero(self) -> bool:
+    def zero(self, tools: bool = False) -> bool:
         """Set the modal command and the loop's DM channel to 0 and post the DM; True once the post reached the
         DM streams, False when not applied yet (no frame boundary within the daemon's wait). A failed post (a
-        damaged DM stream) is a :class:`CommandRefused` whose ``kind`` is ``"OutputError"``."""
-        return bool(self.call("zero")["applied"])
+        damaged DM stream) is a :class:`CommandRefused` whose ``kind`` is ``"OutputError"``. ``tools``: the
+        operator's tools restart as the config starts them (tracker, POL ring, predictor fit forgotten)."""
+        return bool((self.call("zero", tools=True) if tools else self.call("zero"))["applied"])
 
     def step(self, n: int) -> bool:
         """Close the loop for ``n`` frames (1 to 10,000,000), then open it; True when applied."""

@@ -53,9 +53,13 @@ def _build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
     for name, text in (("status", "loop state, counters, latency"), ("stats", "per-stage timing statistics"),
                        ("params", "the parameters with types and limits"), ("trips", "the last safety trips"),
-                       ("ping", "is the daemon answering?"), ("zero", "modal command and loop channel to 0"),
+                       ("ping", "is the daemon answering?"),
                        ("reset-counters", "zero the per-mode limit-hit counters")):
         sub.add_parser(name, help=text)
+    z = sub.add_parser("zero", help="modal command and loop channel to 0")
+    z.add_argument("--tools", action="store_true", help="restart the operator's tools as the config starts them "
+                   "too (optical gains 1, POL ring emptied, predictor fit forgotten): a freshly started daemon's "
+                   "state")
     g = sub.add_parser("get", help="read a parameter")
     g.add_argument("name")
     s = sub.add_parser("set", help="set a parameter (JSON value, or @file.npy for arrays)")
@@ -148,7 +152,9 @@ def _send(client: LoopClient, args: argparse.Namespace) -> dict:
                       atol=args.atol, warmup=args.warmup)
     elif c == "handover":
         client.handover(False if args.no_bumpless else None)
-    else:  # status, stats, params, trips, ping, zero, reset-counters
+    elif c == "zero":
+        client.zero(tools=args.tools)
+    else:  # status, stats, params, trips, ping, reset-counters
         getattr(client, c.replace("-", "_"))()
     return client.last_reply
 

@@ -65,6 +65,9 @@ class CheckReport:
     """The verdict."""
     reason: str
     """Why it failed (empty when passed)."""
+    first_deviation: int = -1
+    """Recorded output (0-based, in recorded order) of the first pair that differs (-1: none): where a replay
+    of a stateful loop parted from the recording."""
 
     def to_dict(self) -> dict:
         d = dict(self.__dict__)
@@ -87,6 +90,8 @@ class CheckReport:
             worst_txt = ", ".join(f"#{i}: max {self.per_element_max[i]:.3g} rms {self.per_element_rms[i]:.3g}"
                                   for i in order)
             lines.append(f"  worst elements: {worst_txt}")
+        if self.first_deviation >= 0:
+            lines.append(f"  first deviation at recorded output {self.first_deviation}")
         return "\n".join(lines)
 
     def save(self, path: Path) -> None:
@@ -213,6 +218,9 @@ def compare_outputs(stream: str, recorded: np.ndarray, rec_trigger: np.ndarray, 
     max_abs = float(absdev.max())
     rms = float(np.sqrt(np.mean(dev**2)))
     rms_rec = float(np.sqrt(np.mean(rec.astype(np.float64) ** 2)))
+    differs = np.flatnonzero(np.any(cap.view(np.uint8).reshape(len(ci), -1) != rec.view(np.uint8).reshape(
+        len(rj), -1), axis=1)) if not bit_exact else np.zeros(0, np.int64)
+    first = int(np.min(np.asarray(rj)[differs])) if differs.size else -1
     limit = tolerance + rtol * rms_rec
     reason = ""
     if not np.isfinite(dev).all():
@@ -231,5 +239,5 @@ def compare_outputs(stream: str, recorded: np.ndarray, rec_trigger: np.ndarray, 
         stream=stream, link=used, compared=len(ci), missing=missing, unmatched=unmatched, bit_exact=bit_exact,
         max_abs=max_abs, rms=rms, rms_recorded=rms_rec, tolerance=tolerance, rtol=rtol,
         per_element_max=tuple(float(v) for v in per_max), per_element_rms=tuple(float(v) for v in per_rms),
-        passed=not reason, reason=reason,
+        passed=not reason, reason=reason, first_deviation=first,
     )

@@ -61,6 +61,8 @@ class RecordedState:
     """``(daemon frame, topic, data)`` of every control change and loop event during the recording."""
     endpoint: str = ""
     """Control endpoint the snapshot came from."""
+    tools_config: str = ""
+    """The daemon's ``tools_config`` digest ('' unknown): how its operator's tools were configured."""
 
     @property
     def integrator_known_zero(self) -> bool:
@@ -75,7 +77,8 @@ def recorded_state(session: Session) -> RecordedState:
     st = RecordedState(snapshot=bool(d), params=dict(d.get("params", {})) if d else {},
                        loop=status.get("loop"), engine=str(status.get("engine", "")),
                        n_modes=int(status.get("n_modes", 0) or 0), frames_at_start=int(status.get("frames", -1)),
-                       endpoint=str(d.get("endpoint", "")) if d else "")
+                       endpoint=str(d.get("endpoint", "")) if d else "",
+                       tools_config=str(status.get("tools_config", "") or ""))
     for ev in session.events():
         topic, data = ev.get("topic"), ev.get("data")
         if topic not in ("param", "event") or not isinstance(data, dict):
@@ -159,10 +162,16 @@ def plan(rec: RecordedState, daemon_status: dict, daemon_params: dict, checked: 
         if not same_value(daemon_params[name], value):
             p.before.append({"cmd": "set", "name": name, "value": _value(value)})
             p.notes.append(f"set {name} to its recorded value")
+    live_tools = str(daemon_status.get("tools_config", "") or "")
+    if not stateless and rec.tools_config and live_tools != rec.tools_config:
+        p.refusals.append(f"the daemon's operator tools are configured otherwise than the recorded daemon's "
+                          f"([og_tracking], [modal_gains], [predictor]: digest {live_tools or 'none'}, recorded "
+                          f"{rec.tools_config}): run it with the recorded loop config")
     if not stateless:
         if rec.integrator_known_zero:
-            p.before.append({"cmd": "zero"})
-            p.notes.append("zeroed the integrator (the recording started from a fresh daemon)")
+            p.before.append({"cmd": "zero", "tools": True})
+            p.notes.append("zeroed the integrator and restarted the operator's tools as configured (the recording "
+                           "started from a fresh daemon)")
         elif rec.snapshot:
             p.refusals.append(f"the recording started after the daemon had run {rec.frames_at_start} frames: its "
                               f"integrator state at the first recorded frame was not recorded, so {checked} "
@@ -179,6 +188,28 @@ def plan(rec: RecordedState, daemon_status: dict, daemon_params: dict, checked: 
     return p
 
 
+# The tools' events a replay re-applies: optical-gain tracking on/off, the predictor on/off and its fits (each
+# recorded with the fit installed, which the replay installs again: the POL ring it was fitted on is not recorded)
+_TOOL_EVENTS = ("og", "predictor", "predictor_fit")
+
+
+def _tool_request(data: dict) -> dict | None:
+    kind = data["kind"]
+    if kind == "og":
+        return {"cmd": "og", "action": "on" if data.get("tracking") else "off"}
+    if kind == "predictor":
+        return {"cmd": "predictor", "action": "on" if data.get("enabled") else "off"}
+    fit = data.get("fit")
+    if not isinstance(fit, dict):
+        return None
+    return {"cmd": "predictor", "action": "install",
+            "fit": {k: np.asarray(v, np.float64) if isinstance(v, list) else v for k, v in fit.items()}}
+
+
+def _tool_text(req: dict) -> str:
+    return f"{req['cmd']} {req['action']}"
+
+
 def _changes(rec: RecordedState, p: Plan) -> None:
     """Control changes during the recording, placed by the daemon's frame count at the recording start."""
     todo = []
@@ -187,9 +218,17 @@ def _changes(rec: RecordedState, p: Plan) -> None:
             todo.append((frame, {"cmd": "set", "name": data["name"], "value": _value(data.get("new"))},
                          f"set {data['name']}"))
         elif topic == "event" and data.get("kind") in ("zero", "step"):
-            req = {"cmd": "zero"} if data["kind"] == "zero" else {"cmd": "step", "n": int(data.get("n", 1))}
+            req = ({"cmd": "zero", "tools": bool(data.get("tools", False))} if data["kind"] == "zero"
+                   else {"cmd": "step", "n": int(data.get("n", 1))})
             todo.append((frame, req, data["kind"]))
-        elif topic == "event" and data.get("kind") in ("swap", "trip", "fallback"):
+        elif topic == "event" and data.get("kind") in _TOOL_EVENTS:
+            req = _tool_request(data)
+            if req is None:
+                p.refusals.append(f"the {data['kind']} event at daemon frame {frame} does not say what it set (a "
+                                  "daemon that did not record its fits): the replay cannot re-apply it")
+                continue
+            todo.append((frame, req, _tool_text(req)))
+        elif topic == "event" and data.get("kind") in ("swap", "trip", "fallback", "handover"):
             p.refusals.append(f"the recording has a {data['kind']} at daemon frame {frame} "
                               f"({data.get('engine') or data.get('reason') or ''}): a replay cannot re-create it; "
                               f"check a session recorded without one")

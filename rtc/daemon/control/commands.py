@@ -131,17 +131,19 @@ class Commands:
 
     def cmd_zero(self, msg: dict) -> dict:
         lp = self.loop
+        tools = bool(msg.get("tools", False))
         self.changes += 1
         try:
-            applied = lp.zero(wait=self._wait_s)
+            applied = lp.zero(wait=self._wait_s, tools=tools)
         except OutputError as exc:  # zeroed, not posted: the reply is the error, not applied
             log.error("%s", exc)
-            lp.emit("event", kind="zero", applied=False, error=str(exc))
+            lp.emit("event", kind="zero", applied=False, tools=tools, error=str(exc))
             raise
-        log.info("zero: modal command and loop channel set to 0%s",
+        log.info("zero: modal command and loop channel set to 0%s%s",
+                 "; the operator's tools restarted as configured" if tools else "",
                  " (DM posted)" if applied else " [queued: no frame boundary yet]")
-        lp.emit("event", kind="zero", applied=applied)
-        return {"applied": applied}
+        lp.emit("event", kind="zero", applied=applied, tools=tools)
+        return {"applied": applied, "tools": tools}
 
     def cmd_step(self, msg: dict) -> dict:
         n = msg.get("n")
@@ -289,30 +291,42 @@ class Commands:
         return reply
 
     def cmd_predictor(self, msg: dict) -> dict:
-        """``predictor fit [frames N] | on | off | status``: fit on the POL ring off the frame thread, install at a
-        frame boundary (each mode falls back to the integrator as the fit's checks decide)."""
+        """``predictor fit [frames N] | install FIT | on | off | status``: fit on the POL ring off the frame thread
+        (or take a given fit, :meth:`FitReport.to_wire`: a recorded one, replayed), install at a frame boundary
+        (each mode falls back to the integrator as the fit's checks decide). The ``predictor_fit`` event carries
+        the fit installed."""
+        from rtc.daemon.loop.predictor import FitReport
+
         lp = self.loop
         action = msg.get("action")
         if action == "status":
             return {"predictor": lp.predictor_state()}
         self._need_ring(f"predictor {action}")
         pred = lp.kernel.predictor
-        if action == "fit":
-            pol = lp.pol_frames(msg.get("frames"))
-            try:
-                report = pred.fit(pol, install=False)
-            except ValueError as exc:
-                raise ParamError(f"predictor fit refused: {exc}") from None
+        if action in ("fit", "install"):
+            if action == "fit":
+                pol = lp.pol_frames(msg.get("frames"))
+                frames = int(len(pol))
+                try:
+                    report = pred.fit(pol, install=False)
+                except ValueError as exc:
+                    raise ParamError(f"predictor fit refused: {exc}") from None
+            else:
+                try:
+                    report = FitReport.from_wire(msg.get("fit"), lp.n_modes, pred.order)
+                except ValueError as exc:
+                    raise ParamError(f"predictor install refused: {exc}") from None
+                frames = report.frames_fit + report.frames_held_out
             installed = lp.install_predictor(report, wait=self._wait_s)
             self.changes += 1
             summary = report.summary()
-            log.info("predictor fit on %d frames: %s%s", len(pol), summary,
+            log.info("predictor %s on %d frames: %s%s", action, frames, summary,
                      "" if installed else " [queued: no frame boundary yet]")
-            lp.emit("event", kind="predictor_fit", installed=installed, **summary)
-            return {"installed": installed, "enabled": pred.enabled, "frames": int(len(pol)), "summary": summary,
-                    "table": report.table()}
+            lp.emit("event", kind="predictor_fit", installed=installed, **summary, fit=report.to_wire())
+            return {"installed": installed, "applied": installed, "enabled": pred.enabled, "frames": frames,
+                    "summary": summary, "table": report.table()}
         if action not in ("on", "off"):
-            raise ParamError(f"predictor: action must be 'fit', 'on', 'off' or 'status', got {action!r}")
+            raise ParamError(f"predictor: action must be 'fit', 'install', 'on', 'off' or 'status', got {action!r}")
         on = action == "on"
         applied = lp.predictor_on(on, wait=self._wait_s)
         self.changes += 1

@@ -217,7 +217,8 @@ def _any(v: object) -> bool:
 
 _NAME = (_is_str, "a parameter name (string)")
 FIELDS: dict[str, dict[str, tuple]] = {
-    "ping": {}, "status": {}, "stats": {}, "params": {}, "trips": {}, "zero": {}, "reset_counters": {},
+    "ping": {}, "status": {}, "stats": {}, "params": {}, "trips": {}, "reset_counters": {},
+    "zero": {"tools": (lambda v: isinstance(v, bool), "true or false")},
     "get": {"name": _NAME},
     "set": {"name": _NAME, "value": (_any, "the value (checked against the parameter's type and limits)")},
     "loop": {"state": (lambda v: v in ("on", "off") or isinstance(v, bool), "'on' or 'off'")},
@@ -231,8 +232,10 @@ FIELDS: dict[str, dict[str, tuple]] = {
     "gains": {"action": (lambda v: v == "optimise", "'optimise'"),
               "frames": (lambda v: v is None or (_is_int(v) and v > 0), "a number of frames (integer > 0)"),
               "dry_run": (lambda v: isinstance(v, bool), "true or false")},
-    "predictor": {"action": (lambda v: v in ("fit", "on", "off", "status"), "'fit', 'on', 'off' or 'status'"),
-                  "frames": (lambda v: v is None or (_is_int(v) and v > 0), "a number of frames (integer > 0)")},
+    "predictor": {"action": (lambda v: v in ("fit", "install", "on", "off", "status"),
+                             "'fit', 'install', 'on', 'off' or 'status'"),
+                  "frames": (lambda v: v is None or (_is_int(v) and v > 0), "a number of frames (integer > 0)"),
+                  "fit": (lambda v: isinstance(v, dict), "a fit: a map of arrays (FitReport.to_wire)")},
     "shadow": {"action": (lambda v: v in ("load", "off", "status"), "'load', 'off' or 'status'"),
                "path": (lambda v: v is None or _is_str(v), "a model file path (string)"),
                "reference": (lambda v: v is None or _is_str(v), "an .npz path (string)"),

@@ -57,23 +57,43 @@ _CONTROLLER = ("gain", "leak", "mult", "limit", "gain_factors", "leak_factors", 
 _PREPROCESS = ("dark", "reference", "image_norm", "flux_min")
 
 
+class _Request:
+    """A closure for the loop thread, set ``done`` once it ran at the boundary after ``frame`` frames."""
+
+    __slots__ = ("fn", "done", "frame")
+
+    def __init__(self, fn: Callable[[], object]) -> None:
+        self.fn = fn
+        self.done = threading.Event()
+        self.frame = -1
+
+
 class LoopApi:
     """The requests and reads of :class:`rtc.daemon.loop.RtcLoop` (a mixin: the state is the loop's)."""
 
     def emit(self, topic: str, **data: object) -> None:
-        """Queue an event for the telemetry socket (topics ``param`` and ``event``), stamped with frame and time."""
-        self.events.append((topic, {**data, "frame": self.timer.frames, "t_ns": now_ns()}))
+        """Queue an event for the telemetry socket (topics ``param`` and ``event``), stamped with time and frame.
+
+        ``frame`` is the loop's frame count at the boundary where this thread's last request applied, when one
+        applied since its last event (a change that took effect after ``frame`` frames: a replay re-applies it
+        there); otherwise the count now."""
+        req = getattr(self._requests_of_thread, "last", None)
+        self._requests_of_thread.last = None
+        frame = req.frame if req is not None and req.frame >= 0 else self.timer.frames
+        self.events.append((topic, {**data, "frame": frame, "t_ns": now_ns()}))
 
     def submit(self, fn: Callable[[], object], wait: float | None = None) -> bool:
         """Run ``fn()`` in the loop thread at the next frame boundary; optionally wait ``wait`` s for it.
 
-        Returns whether it ran within ``wait`` (True immediately when not waiting).
+        Returns whether it ran within ``wait`` (True immediately when not waiting). The frame count at which it
+        ran stamps this thread's next :meth:`emit`.
         """
-        done = threading.Event()
-        self._pending.append((fn, done))
+        req = _Request(fn)
+        self._requests_of_thread.last = req
+        self._pending.append(req)
         if self.state != "ACTIVE":
             self._apply_pending(idle=True)  # no loop thread running: apply here
-        return done.wait(wait) if wait else True
+        return req.done.wait(wait) if wait else True
 
     def _has_requests(self) -> bool:
         # checked by the waiter between wait slices: requests, a new engine, or a stop end a frameless wait
@@ -141,8 +161,10 @@ class LoopApi:
             raise ParamError(f"{name}: not settable")
         return self.submit(fn, wait)
 
-    def zero(self, wait: float | None = None) -> bool:
+    def zero(self, wait: float | None = None, tools: bool = False) -> bool:
         """Modal command and loop channel to 0; posted to the DM (sum and loop channel) at once, frames or not.
+        ``tools``: the operator's tools restart too, as the config starts them
+        (:meth:`~rtc.daemon.loop.kernel.FrameKernel.restart_tools`).
 
         Returns True when the zeroed command was posted within ``wait`` s (without ``wait``: True once queued),
         False when not yet.
@@ -156,6 +178,10 @@ class LoopApi:
 
         def fn() -> None:
             self.kernel.zero()
+            if tools:
+                self.kernel.restart_tools(self.cfg)
+                self.og_tracker = self.kernel.og
+                self._og_published = 0
             self._dm_dirty = True
             self._post_waiters.append(posted)
 
@@ -298,7 +324,7 @@ class LoopApi:
             "trips": self.safety.trip_count, "safety": self.safety.enabled,
             "limit_hits_total": int(ctl.limit_hits.sum()),
             "flux_switch": None if self.flux_switch is None else self.flux_switch.state(),
-            **self._tools_status(),
+            "tools_config": self.tools_digest, **self._tools_status(),
         }
 
     def _tools_status(self) -> dict:

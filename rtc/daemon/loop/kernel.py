@@ -112,6 +112,9 @@ class FrameKernel:
         The optical gains in use (the tracker's last, 1 before any).
     og_windows : int
         Tracker windows ended (the daemon publishes each).
+    og_origin : int
+        :attr:`frames` when the tracker was attached: its frame 0 (the dither's phase and its windows count from
+        it, so a replay through a daemon that ran before sees the recorded dither).
     defer_observe : bool
         The caller runs :meth:`observe` after the DM post (the daemon); False: :meth:`control` does.
     """
@@ -147,6 +150,7 @@ class FrameKernel:
         self.ncpa = controller.zeropoint.copy()
         self.optical_gains = np.ones(n)
         self.og_windows = 0
+        self.og_origin = 0
         self.defer_observe = False
         self._observe: tuple | None = None  # (frame, reconstruction or None): the tracker's input of this frame
         self._was_closed = controller.closed
@@ -196,6 +200,7 @@ class FrameKernel:
             np.copyto(self.base_factors, ctl.gain_factors)
             np.copyto(self.ncpa, ctl.zeropoint)
         self.og, self.og_apply_gains, self.og_apply_zeropoint = tracker, bool(apply_gains), bool(apply_zeropoint)
+        self.og_origin = self.frames  # its frame 0: the same dither whatever the loop's frame count (a replay)
         tracker.set_enabled(True)
         tracker.reset()
         self._tools_changed()
@@ -342,7 +347,7 @@ class FrameKernel:
         if closed != self._was_closed:
             self._reset_tools()
         og, pl, pred = self.og, self.pol, self.predictor
-        k = self.frames
+        k = self.frames - self.og_origin  # the dither's phase counts from the tracker's attachment
         if og is not None:
             self.probe = og.probe(k) if closed else None
         observed = None  # this frame's reconstruction, for the tracker (None: not reconstructed)
@@ -485,4 +490,18 @@ class FrameKernel:
         self.applied[...] = 0.0
         if self.tools:
             self._reset_tools(zeroed=True)
+
+    def restart_tools(self, cfg) -> None:
+        """The tools as a loop of ``cfg`` starts them (``rtc ctl zero --tools``, after :meth:`zero`): a new
+        tracker if the config tracks (optical gains 1, the designed gain factors and zeropoint back), an empty
+        POL ring, an unfitted predictor, no ramp. With the integrator zeroed this is the state of a freshly
+        started daemon, which a HIL check of a recording made from one needs."""
+        self.detach_og()
+        self.pol = self.ring = self.predictor = None
+        self.ramp = None
+        self.optical_gains[...] = 1.0
+        self.og_windows = 0
+        self._tools_changed()
+        self.configure_tools(cfg)
+        self._was_closed = False  # as a kernel is built: a loop closed now is closed afresh at the next frame
 

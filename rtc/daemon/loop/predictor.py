@@ -155,6 +155,65 @@ class FitReport:
                 "frames_fit": self.frames_fit, "frames_held_out": self.frames_held_out}
 
 
+    # ------------------------------------------------------------------ the wire and the record
+    def to_wire(self) -> dict:
+        """What installs this fit elsewhere (:meth:`from_wire`): the method per mode as codes (0 integrator, 1
+        ``ls``, 2 ``kalman``) and every array in float64 (``frames_fit``, ``frames_held_out`` as ints). The
+        ``predictor_fit`` event carries it, so a replay installs the very fit the recorded run used."""
+        return {"method": np.array([_CODES[m] for m in self.method], np.int8), "active": self.active.copy(),
+                "stable": self.stable.copy(), **{k: np.asarray(getattr(self, k), np.float64) for k in _WIRE_ARRAYS},
+                "frames_fit": int(self.frames_fit), "frames_held_out": int(self.frames_held_out)}
+
+    @classmethod
+    def from_wire(cls, d: dict, n_modes: int, order: int) -> FitReport:
+        """The fit of :meth:`to_wire` (arrays or nested lists, as a request or a recorded event carries them).
+
+        Raises
+        ------
+        ValueError
+            A key missing or unknown, an array of the wrong shape, a method code out of range, a non-finite
+            least-squares coefficient: the message names the key.
+        """
+        if not isinstance(d, dict):
+            raise ValueError(f"fit: a map of arrays (FitReport.to_wire), got {type(d).__name__}")
+        want = {"method", "active", "stable", *_WIRE_ARRAYS, "frames_fit", "frames_held_out"}
+        if set(d) != want:
+            missing, extra = sorted(want - set(d)), sorted(set(d) - want)
+            raise ValueError(f"fit: keys missing {missing}, unknown {extra}")
+        shapes = {"coefficients": (n_modes, order), "ar2": (n_modes, 2), "kalman_gain": (n_modes, 2)}
+        out: dict = {}
+        for key in ("method", "active", "stable", *_WIRE_ARRAYS):
+            try:
+                a = np.asarray(d[key], np.float64)
+            except (TypeError, ValueError):
+                raise ValueError(f"fit.{key}: not an array of numbers") from None
+            shape = shapes.get(key, (n_modes,))
+            if a.shape != shape:
+                raise ValueError(f"fit.{key}: shape {a.shape}, this predictor needs {shape}")
+            out[key] = a
+        codes = out.pop("method")
+        if not np.all(np.isin(codes, list(_CODES.values()))):
+            raise ValueError(f"fit.method: codes must be {sorted(_CODES.values())} (integrator, ls, kalman)")
+        if not np.all(np.isfinite(out["coefficients"])):
+            raise ValueError("fit.coefficients: must be finite")
+        names = {v: k for k, v in _CODES.items()}
+        method = tuple(names[int(c)] for c in codes)
+        for key in ("frames_fit", "frames_held_out"):
+            if isinstance(d[key], bool) or not isinstance(d[key], (int, np.integer)) or d[key] < 0:
+                raise ValueError(f"fit.{key}: a frame count (integer >= 0), got {d[key]!r}")
+        active = out.pop("active") != 0
+        if np.any(active & (codes == 0)):
+            raise ValueError("fit.active: a mode on the integrator (method 0) cannot be active")
+        reason = tuple("" if a else "installed fit: on the integrator" for a in active)
+        return cls(method=method, reason=reason, active=active, stable=out.pop("stable") != 0, **out,
+                   frames_fit=int(d["frames_fit"]), frames_held_out=int(d["frames_held_out"]))
+
+
+_CODES = {"integrator": 0, "ls": 1, "kalman": 2}
+_WIRE_ARRAYS = ("coefficients", "ar2", "kalman_gain", "err_ls_nm", "err_kalman_nm", "err_predictor_nm",
+                "err_persistence_nm", "err_integrator_nm", "integrator_gain")
+
+
 # ---------------------------------------------------------------------------------------------- stability
 def closed_loop_stable(num: np.ndarray, den: np.ndarray | None, lags: np.ndarray, weights: np.ndarray,
                        og_margin: float, *, steps: int = 7) -> bool:

@@ -109,6 +109,7 @@ class RtcLoop(LoopApi, LoopHealth):
         # (topic, payload) for the telemetry socket: parameter changes and loop events; appended from any
         # thread (deque appends are atomic), drained by the control server
         self.events: collections.deque = collections.deque(maxlen=4096)
+        self._requests_of_thread = threading.local()  # .last: a thread's last request (its frame stamps emit)
         self.timer = LoopTimer(cfg.control.stats_ring, int(cfg.safety.overrun_us * 1e3))
         self.slot = EngineSlot(engine, str(cfg.engine.path) or "given", self.preprocessor_for,
                                fallback=load_fallback(cfg, self.model_spec, self.preprocessor_for),
@@ -121,6 +122,7 @@ class RtcLoop(LoopApi, LoopHealth):
             self._load_factors(resolve_path(cfg, cfg.controller.factors))
         # the operator's tools: the tracker object outlives `og off` (its gains and state), the shadow engine
         self.og_tracker = self.kernel.og
+        self.tools_digest = cfg.tools_digest()  # in status: a HIL check matches the tool config with it
         self._og_published = 0  # tracker windows published (stream <loop>_og, event og_window)
         self.shadow: ShadowEngine | None = None
         if cfg.shadow.path:
@@ -137,7 +139,7 @@ class RtcLoop(LoopApi, LoopHealth):
         # frame instead of stalling it mid-frame (snapshots at random times cost missed frames at 2 kHz)
         self._snapshot_request = False
         self._frame_done = threading.Event()
-        self._pending: collections.deque = collections.deque()
+        self._pending: collections.deque = collections.deque()  # _Request s for the loop thread
         self.last_trip: str = ""
         self.last_cnt0 = -1
         self.stop_requested = False
@@ -282,12 +284,13 @@ class RtcLoop(LoopApi, LoopHealth):
         """Run the queued requests; ``idle`` (no frame in flight): post the DM now if a request changed it."""
         self.slot.take_pending()
         while self._pending:
-            fn, done = self._pending.popleft()
+            req = self._pending.popleft()
             try:
-                fn()
+                req.fn()
             except Exception:  # a bad request must never end the loop; it is logged with its traceback
                 log.exception("control request failed in the loop thread")
-            done.set()
+            req.frame = self.timer.frames
+            req.done.set()
         if idle and self._dm_dirty:
             self._post_idle()
 

@@ -350,6 +350,18 @@ class LoopConfig:
             raise conftree.ConfigError("predictor.enabled: the predictor is fitted on the pseudo-open-loop ring; "
                                        "set modal_gains.pol_ring_frames (e.g. 8192)")
 
+    def tools_digest(self) -> str:
+        """A short hash of the sections that decide what the operator's tools do to the loop's outputs
+        (``[og_tracking]``, ``[modal_gains]``, ``[predictor]``): two loops with the same digest run the tools the
+        same way (``status``; a HIL check compares the recording's with the daemon's)."""
+        import hashlib
+        import json
+        from dataclasses import asdict
+
+        text = json.dumps({s: asdict(getattr(self, s)) for s in ("og_tracking", "modal_gains", "predictor")},
+                          sort_keys=True, default=str)
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
+
 
 def load_loop_config(path: str | Path, overrides: dict | None = None) -> LoopConfig:
     """Load and validate a loop config; relative paths will resolve against the file's folder."""

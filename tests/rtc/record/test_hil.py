@@ -79,7 +79,7 @@ def test_prepare_sets_what_differs_zeroes_and_reapplies_a_change_at_its_frame():
     assert ds.prepare() is None and ds.state == "prepared"
     assert set(asked) == {"tcp://rec:1"}                     # the endpoint the session recorded
     before = [m for m in daemon.sent if m["cmd"] not in ("status", "params", "get")]
-    assert before == [{"cmd": "set", "name": "gain", "value": 0.3}, {"cmd": "zero"},
+    assert before == [{"cmd": "set", "name": "gain", "value": 0.3}, {"cmd": "zero", "tools": True},
                       {"cmd": "set", "name": "loop", "value": True}]
     assert drains == [1]                                     # the zero's DM post is not a replayed frame's
     assert any("set gain" in n for n in ds.notes) and any("zeroed the integrator" in n for n in ds.notes)

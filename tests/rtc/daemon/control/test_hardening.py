@@ -156,7 +156,7 @@ def test_zero_over_the_socket_answers_a_failed_dm_post(loop_config, camera, kit)
     gen = run_daemon(loop_config, camera, kit)
     loop, call, cfg = next(gen)
     try:
-        assert call({"cmd": "zero"}) == {"ok": True, "applied": True}
+        assert call({"cmd": "zero"}) == {"ok": True, "applied": True, "tools": False}
         os.truncate(stream_path(names["dm"]), 1000)
         reply = call({"cmd": "zero"})
         assert reply["ok"] is False and reply["type"] == "OutputError"

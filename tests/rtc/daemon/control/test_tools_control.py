@@ -169,3 +169,28 @@ def test_rtc_ctl_prints_the_tools_tables(client, capsys, tmp_path):
     assert ctl.main([*ep, "shadow", "status"]) == 0
     assert "rms difference (nm)" in capsys.readouterr().out
     assert ctl.main([*ep, "--json", "og", "off"]) == 0
+    # zero --tools: integrator 0 and the tools as the config starts them (ring emptied, fit forgotten)
+    assert c.status()["predictor"]["fitted"]
+    assert ctl.main([*ep, "zero", "--tools"]) == 0
+    st = c.status()
+    assert st["pol_ring"]["held"] < 100 and not st["predictor"]["fitted"]
+
+
+def test_a_fit_travels_as_arrays_and_a_bad_one_is_refused_with_the_key(client):
+    loop, c, cfg = client
+    c.loop(True)
+    assert _wait(lambda: c.status()["pol_ring"]["held"] >= 300, 15.0)
+    fitted = c.predictor("fit")
+    report = loop.kernel.predictor.report
+    wire = report.to_wire()
+    c.zero(tools=True)
+    assert not c.status()["predictor"]["fitted"]
+    reply = c.call("predictor", action="install", fit=wire)
+    assert reply["installed"] and reply["applied"] and reply["summary"] == fitted["summary"]
+    got = loop.kernel.predictor.report
+    assert got.method == report.method and np.array_equal(got.coefficients, report.coefficients)
+    bad = {**wire, "coefficients": wire["coefficients"][:, :1]}
+    with pytest.raises(CommandRefused, match="fit.coefficients: shape"):
+        c.call("predictor", action="install", fit=bad)
+    with pytest.raises(CommandRefused, match="keys missing"):
+        c.call("predictor", action="install", fit={"method": wire["method"]})
