@@ -10,6 +10,7 @@ import argparse
 import logging
 import signal
 import sys
+from pathlib import Path
 
 from conftree import ConfigError, parse_overrides
 
@@ -43,6 +44,11 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, default=None, help="stop after N frames")
     p.add_argument("--duration", type=float, default=None, help="stop after S seconds of simulated time")
     p.add_argument("--no-truth", action="store_true", help="do not write the simtruth stream")
+    p.add_argument("--settle", type=int, default=0, metavar="N",
+                   help="start the science camera's long exposure at frame N (the loop's convergence left out)")
+    p.add_argument("--summary", metavar="PATH", help="at the end, write the run's summary (on-axis long-exposure "
+                   "Strehl, pointing, tip-tilt and high-order residuals from --settle on, and the conditions) as "
+                   "JSON to PATH")
     p.add_argument("--wait-reader", type=float, default=0.0, metavar="S",
                    help="wait up to S seconds for camera readers before the first frame")
     p.add_argument("--readers", type=int, default=1, metavar="N",
@@ -106,6 +112,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.frames is not None and args.frames < 1:
         print("rtc sim: --frames must be >= 1", file=sys.stderr)
         return 2
+    if args.settle < 0 or (args.frames is not None and args.settle >= args.frames):
+        print(f"rtc sim: --settle must be >= 0 and below --frames, got {args.settle}", file=sys.stderr)
+        return 2
     try:
         cfg = load_sim_config(args.config, parse_overrides(args.set))
     except ConfigError as exc:
@@ -116,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         proc = SimProcess(cfg, clock=args.clock, seed=args.seed, modulated=args.modulated,
                           magnitude=args.magnitude, truth=not args.no_truth, wait_reader_s=args.wait_reader,
-                          wait_readers=args.readers)
+                          wait_readers=args.readers, settle=args.settle)
     except ConfigError as exc:
         print(f"rtc sim: config error: {exc}", file=sys.stderr)
         return 2
@@ -134,4 +143,11 @@ def main(argv: list[str] | None = None) -> int:
     log.info("rtc sim: done: %d frames (%.3f s simulated) in %.1f s wall; DM updates %d, timeouts %d, "
              "overruns %d, late commands %d, DM stream incidents %d", stats.frames, stats.sim_s, stats.wall_s,
              stats.dm_updates, stats.dm_timeouts, stats.overruns, stats.late_commands, stats.dm_problems)
+    if args.summary:
+        import json
+
+        summary = proc.summary(stats)
+        Path(args.summary).write_text(json.dumps(summary, indent=1) + "\n")
+        log.info("rtc sim: on-axis long-exposure Strehl %.4f over %d frames from frame %d (summary: %s)",
+                 summary["strehl_long"], summary["frames"], args.settle, args.summary)
     return 0

@@ -220,6 +220,12 @@ class ScienceConfig:
     image_px: int = field(default=64, metadata=bounds(8, 1024))  # side of the science image (a cut-out of the PSF)
     # the science stream is written every this many WFS frames (the long exposure takes every frame)
     decimation: int = field(default=10, metadata=bounds(1, 100000))
+    # non-common-path aberration: a static power-law map on the science path only (the WFS never sees it), nm rms
+    # over the pupil, piston and tip-tilt removed; 0: none. The loop cancels it through its zeropoint
+    # (`SimBench.ncpa_opd_nm` projected on the modes, sign flipped)
+    ncpa_nm: float = field(default=0.0, metadata=bounds(0.0, 2000.0))
+    ncpa_index: float = field(default=3.0, metadata=bounds(0.0, 6.0))  # power-law index of its PSD
+    ncpa_seed: int = field(default=0, metadata=bounds(0))  # seed of its map (independent of the run's seed)
 
 
 @dataclass(frozen=True)

@@ -91,11 +91,14 @@ class SimProcess:
         Before the first frame, wait up to this long for readers on the camera stream (0: do not wait).
     wait_readers : int
         How many camera readers to wait for (e.g. 2: the daemon and a recorder, so neither misses frame 0).
+    settle : int
+        The science camera's long exposure (and its Strehl, residual terms and pointing) starts at this frame:
+        the loop's convergence is left out (:meth:`summary`).
     """
 
     def __init__(self, cfg, *, clock: str = "lockstep", seed: int | None = None, modulated: bool | None = None,
                  magnitude: float | None = None, truth: bool = True, wait_reader_s: float = 0.0,
-                 wait_readers: int = 1):
+                 wait_readers: int = 1, settle: int = 0):
         if clock not in ("lockstep", "realtime"):
             raise ValueError(f"clock must be 'lockstep' or 'realtime', got {clock!r}")
         if magnitude is not None:
@@ -111,6 +114,8 @@ class SimProcess:
         self.truth = truth
         self.wait_reader_s = wait_reader_s
         self.wait_readers = max(1, int(wait_readers))
+        self.settle = max(0, int(settle))
+        self.seed = cfg.seed if seed is None else int(seed)
         self.stop_requested = False
         self._streams: list[Stream] = []
 
@@ -248,6 +253,23 @@ class SimProcess:
         wall = time.monotonic() - t0
         return RunStats(k, n_updates, n_timeouts, n_over, tl.late_commands, wall, k * tl.frame_s, dm.incidents)
 
+    def summary(self, stats: RunStats | None = None) -> dict:
+        """The run in numbers: the science camera's long exposure from frame ``settle`` on
+        (:meth:`~sim_hw.science.ScienceCamera.long_exposure_summary`: on-axis ``strehl_long``, ``strehl_long_peak``,
+        pointing, tip-tilt and high-order medians), the conditions (config, seed, sensor, magnitude, r0, wind
+        speeds, NCPA, misregistration, frame rate) and, with ``stats``, the run's counters."""
+        from dataclasses import asdict
+
+        c = self.cfg
+        out = {"config": c.name, "seed": self.seed, "sensor": "modulated" if self.modulated else "unmodulated",
+               "magnitude": c.photons.magnitude, "r0_m": c.atmosphere.r0_m,
+               "wind_speeds_m_s": list(c.atmosphere.wind_speeds_m_s), "frame_rate_hz": c.timing.frame_rate_hz,
+               "ncpa_nm": c.science.ncpa_nm, "dm_shift_act": list(c.misregistration.dm_shift_act),
+               "settle": self.settle, **self.bench.science.long_exposure_summary()}
+        if stats is not None:
+            out["run"] = asdict(stats)
+        return out
+
     def _wait_for_reader(self, cam: Stream) -> None:
         end = time.monotonic() + self.wait_reader_s
         while (self.wait_reader_s > 0 and len(cam.reader_pids()) < self.wait_readers and time.monotonic() < end
@@ -259,8 +281,12 @@ class SimProcess:
         cam.set_keyword("t_sim_s", float(f.t_center_s))
         cnt0 = cam.write(f.raw)
         science = self.bench.science
+        if f.index == self.settle and self.settle:
+            science.reset()  # the long exposure starts here
         publish = f.index % self.cfg.science.decimation == 0
-        img, strehl = science.accumulate(f.residual_opd_nm, with_strehl=publish)
+        ncpa = self.bench.ncpa_opd_nm
+        img, strehl = science.accumulate(f.residual_opd_nm if ncpa is None else f.residual_opd_nm + ncpa,
+                                         with_strehl=publish)
         if publish:
             sci.set_keyword("frame", f.index)
             sci.set_keyword("strehl", strehl)

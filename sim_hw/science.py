@@ -36,6 +36,10 @@ import numpy as np
 import scipy.fft
 
 from .errors import SimShapeError
+from .screens import power_law_opd
+
+NCPA_SEED = 0x4E435041
+"""Mixed into the seed of an NCPA map (:func:`ncpa_map`), so that it never repeats a screen of the same seed."""
 
 __all__ = ["ScienceCamera", "ResidualTerms", "TipTilt", "residual_rms_nm", "residual_terms"]
 
@@ -44,6 +48,20 @@ __all__ = ["ScienceCamera", "ResidualTerms", "TipTilt", "residual_rms_nm", "resi
 _GRID = np.linspace(-1.0, 1.0, 5)
 _SHRINK = 4.0
 _STAGES = 6
+
+
+def ncpa_map(mask: np.ndarray, rms_nm: float, index: float, seed: int) -> np.ndarray:
+    """A static science-path aberration (NCPA): a power-law map with piston and tip-tilt removed (a science tilt
+    is a pointing offset, not an aberration), ``rms_nm`` over ``mask``, zero outside it, from
+    ``default_rng([seed, NCPA_SEED])``."""
+    m = np.asarray(mask, bool)
+    opd = power_law_opd(np.random.default_rng([seed, NCPA_SEED]), m.shape[0], index, 1.0, mask=m)
+    y, x = np.indices(m.shape)
+    a = np.stack([np.ones(m.sum()), x[m], y[m]], axis=1)
+    v = opd[m] - a @ np.linalg.lstsq(a, opd[m].astype(np.float64), rcond=None)[0]
+    out = np.zeros_like(opd)
+    out[m] = v * (rms_nm / max(float(np.sqrt(np.mean(v**2))), 1e-30))
+    return out
 
 
 def residual_rms_nm(opd_nm: np.ndarray, mask: np.ndarray) -> float:

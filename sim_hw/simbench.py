@@ -16,7 +16,7 @@ from .dm import DeformableMirror
 from .modes import ModalBasis, build_modal_basis
 from .pupils import make_pupil, petal_masks, petal_of
 from .pyramid import PyramidSensor
-from .science import ScienceCamera
+from .science import ScienceCamera, ncpa_map
 
 __all__ = ["SimBench", "build_bench"]
 
@@ -55,6 +55,10 @@ class SimBench:
                            if cfg.atmosphere.enabled else None)
         self.camera = EmccdCamera(cfg.camera, cfg.timing.frame_rate_hz)
         self.science = ScienceCamera(self.pupil, cfg.science)
+        sc = cfg.science
+        self.ncpa_opd_nm: np.ndarray | None = (ncpa_map(self.mask, sc.ncpa_nm, sc.ncpa_index, sc.ncpa_seed)
+                                               if sc.ncpa_nm > 0 else None)
+        """The static science-path aberration (``science.ncpa_nm``), (N, N) nm; None without one."""
         self._wfs: dict[bool, PyramidSensor] = {}
         self._modes: ModalBasis | None = None
 

@@ -35,6 +35,7 @@ import numpy as np
 
 from rtc.offline.closed_loop import BASE_SYSTEMS, SYSTEMS
 from rtc.offline.runs import Backend, run_missing
+from sim_hw.science import NCPA_SEED
 
 __all__ = ["KINDS", "BEST_GAINS", "RobustnessConfig", "RunSpec", "run_one", "sweep", "choose", "table", "plot",
            "og_tracker", "zeropoint_mode"]
@@ -49,9 +50,6 @@ BEST_GAINS = {"small": {4.0: (0.9, 0.9, 0.3), 8.0: (0.7, 0.7, 0.3), 11.0: (0.3, 
 models whose crops had a 2-pixel zero border. The shipped (border-0) models' sweep
 (``docs/benchmarks/closed_loop_small.json``) gives the same gains at magnitudes 8-12 for the two systems that close
 (0.7 / 0.7 at 8); its CNN's best is 0.7 at magnitude 4 and 0.1 at 13."""
-
-NCPA_SEED = 0x4E435041
-"""Mixed with the run seed so the NCPA map differs from the turbulence."""
 
 
 @dataclass(frozen=True)
@@ -177,18 +175,11 @@ def zeropoint_mode(row: dict) -> str:
 
 
 def ncpa_map(bench: Any, rms_nm: float, index: float, seed: int) -> np.ndarray:
-    """The static science-path aberration of a run: a power-law map with piston and tip-tilt removed (a science
-    tilt is a pointing offset, not an aberration), ``rms_nm`` over the pupil, zero outside it."""
-    from sim_hw.screens import power_law_opd
+    """The static science-path aberration of a run (:func:`sim_hw.science.ncpa_map` on the bench's pupil, seeded
+    by the run's seed)."""
+    from sim_hw.science import ncpa_map as science_ncpa
 
-    m = bench.mask
-    opd = power_law_opd(np.random.default_rng([seed, NCPA_SEED]), bench.n, index, 1.0, mask=m)
-    y, x = np.indices(m.shape)
-    a = np.stack([np.ones(m.sum()), x[m], y[m]], axis=1)
-    v = opd[m] - a @ np.linalg.lstsq(a, opd[m].astype(np.float64), rcond=None)[0]
-    out = np.zeros_like(opd)
-    out[m] = v * (rms_nm / max(float(np.sqrt(np.mean(v**2))), 1e-30))
-    return out
+    return science_ncpa(bench.mask, rms_nm, index, seed)
 
 
 def run_one(spec: RunSpec, cfg: RobustnessConfig) -> dict[str, Any]:

@@ -44,7 +44,7 @@ import numpy as np
 
 from engines import EngineError
 from rtc.daemon.loop.models import build_preprocessor
-from rtc.daemon.loop.shadow import HandoverRamp
+from rtc.daemon.loop.shadow import DmStepWatch, HandoverRamp
 from rtc.daemon.loop.timing import STAGES
 from rtc.daemon.loop.health import PostResult
 from rtc.errors import DaemonConfigError, OutputError, ParamError
@@ -275,6 +275,9 @@ class LoopApi:
             self.kernel.start_ramp(HandoverRamp(mismatch, profile=profile) if ramped else None)
             self.shadow = new_shadow
             self._shadow_errors = 0
+            self._step_watch = DmStepWatch(self.kernel.channels.loop_cmd, self.cfg.handover.ramp_frames + 100)
+            self.last_handover = {"from": new_shadow.label, "to": shadow.label, "bumpless": ramped,
+                                  "frame": self.timer.frames}
             result.update(switched=True, reason="", ramped=ramped)
         self.submit(fn, wait)
         return result
@@ -400,7 +403,8 @@ class LoopApi:
         if not per_mode:
             a = {k: v for k, v in a.items() if not isinstance(v, np.ndarray)}
         return {"engine": sh.label, "may_switch": self.cfg.shadow.may_switch, "runs": sh.runs,
-                "skipped": sh.skipped, "overwritten": sh.overwritten, "cost_us": sh.cost_ns / 1e3, **a}
+                "skipped": sh.skipped, "overwritten": sh.overwritten, "cost_us": sh.cost_ns / 1e3,
+                "last_handover": self.last_handover, **a}
 
     def wait_frame_boundary(self, timeout: float) -> bool:
         """Block until the loop has finished a frame (it then waits for the next one), at most ``timeout`` s.

@@ -125,6 +125,8 @@ class RtcLoop(LoopApi, LoopHealth):
         self.tools_digest = cfg.tools_digest()  # in status: a HIL check matches the tool config with it
         self._og_published = 0  # tracker windows published (stream <loop>_og, event og_window)
         self.shadow: ShadowEngine | None = None
+        self._step_watch = None  # DmStepWatch of a hand-over in progress
+        self.last_handover: dict | None = None  # the last hand-over: engines, frame, measured DM steps
         if cfg.shadow.path:
             self.shadow = self._start_shadow(cfg.shadow.path)
         self._shadow_margin_ns = int(cfg.shadow.margin_us * 1e3)
@@ -367,6 +369,9 @@ class RtcLoop(LoopApi, LoopHealth):
         dm.post(atime, trigger)
         t_post = _clock_ns(CLOCK_ISIO)
         self._dm_dirty = False  # this frame's posts carry any zeroing
+        if self._step_watch is not None and self._step_watch.note(kernel.channels.loop_cmd):
+            self.last_handover.update(self._step_watch.result())  # the hand-over's DM steps, as posted
+            self._step_watch = None
         # secondary outputs after the DM: they are not on the frame -> DM latency path
         st = io.streams
         dm.post_loop_channel(atime, trigger)

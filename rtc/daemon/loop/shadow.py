@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["ShadowEngine", "HandoverRamp", "predicted_step_um", "bumpless_profile", "handover_steps"]
+__all__ = ["ShadowEngine", "HandoverRamp", "DmStepWatch", "predicted_step_um", "bumpless_profile", "handover_steps"]
 
 _COST_SMOOTHING = 16  # the shadow's cost estimate: a running mean over ~16 runs
 
@@ -139,6 +139,39 @@ def predicted_step_um(m2c: np.ndarray, gain_mult: np.ndarray, mismatch_nm: np.nd
     ``mismatch_nm`` (``y_new - y_old``) off the old one's: ``max |M2C (gain*mult * mismatch)| / ramp_frames``."""
     step = np.dot(m2c, (gain_mult * mismatch_nm).astype(np.float32))
     return float(np.max(np.abs(step))) / max(int(ramp_frames), 1)
+
+
+class DmStepWatch:
+    """The measured side of a hand-over: the largest actuator step of the loop channel, frame by frame, for
+    ``frames`` frames from the switch (the DM as posted, beside the predicted step).
+
+    Parameters
+    ----------
+    loop_cmd : (n_act, n_act) array
+        The loop channel before the switch (copied).
+    frames : int
+        Frames to watch; :meth:`result` then says ``first_step_um`` (the switch's frame), ``max_step_um`` (all
+        watched frames) and ``typical_step_um`` (median over the last half: the loop's own frame-to-frame motion,
+        the scale a step is judged against).
+    """
+
+    def __init__(self, loop_cmd: np.ndarray, frames: int) -> None:
+        self.prev = np.array(loop_cmd, np.float32)
+        self.frames = max(2, int(frames))
+        self.steps: list[float] = []
+        self._diff = np.empty_like(self.prev)
+
+    def note(self, loop_cmd: np.ndarray) -> bool:
+        """One posted frame; True once ``frames`` were watched."""
+        np.subtract(loop_cmd, self.prev, out=self._diff)
+        self.steps.append(float(np.max(np.abs(self._diff))))
+        np.copyto(self.prev, loop_cmd)
+        return len(self.steps) >= self.frames
+
+    def result(self) -> dict:
+        s = np.asarray(self.steps)
+        return {"first_step_um": float(s[0]), "max_step_um": float(s.max()),
+                "typical_step_um": float(np.median(s[len(s) // 2:])), "frames_watched": len(s)}
 
 
 class HandoverRamp:

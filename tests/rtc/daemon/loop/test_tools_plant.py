@@ -183,6 +183,10 @@ def test_a_bumpless_handover_steps_the_dm_by_the_mismatch_share_of_one_ramp_fram
                      f"{r['predicted_step_um']:.5f} um; whole move {total:.5f} um, its 1/{ramp} share "
                      f"{total / ramp:.5f} um; steps before the switch {noise:.2e} um")
         np.testing.assert_allclose(r["total_move_um"], total, rtol=0.02)
+        measured = p.loop.last_handover  # the daemon's own watch of the posted DM: the same largest step
+        assert measured["bumpless"] is bumpless and measured["frames_watched"] == ramp + 100
+        np.testing.assert_allclose(measured["max_step_um"], largest, rtol=1e-4, atol=3 * noise)
+        assert measured["typical_step_um"] < 0.05 * largest
         if bumpless:
             assert largest <= total / ramp + 3 * noise
             assert largest >= 0.95 * total / ramp  # it moves at that rate (not slower)
