@@ -14,6 +14,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "stalls": ("rtc.bench.stalls", "how often a spinning thread loses its CPU, how late a sleeper wakes"),
     "record": ("rtc.bench.record", "recorder throughput and drops at 4x64x64 float32, 2 kHz"),
     "faults": ("rtc.bench.faults", "seeded fault injection on a running loop: crashes, stuck loops, recorder losses"),
+    "operator": ("rtc.bench.operator", "the operator's tools through the daemon against rtc sim: Strehl off / on"),
 }
 
 

@@ -468,6 +468,9 @@ class RtcLoop(LoopApi, LoopHealth):
                 sh.preprocess(kernel.slot.x)
             sh.reconstruct(kernel.modeval)
             sh.last_run_frame = self.timer.frames
+            if self._step_watch is not None:  # a hand-over's first frame: its step against the engine left
+                self._step_watch.counterfactual(self.m2c, self.controller.effective("gain_mult"), kernel.modeval,
+                                                sh.modeval)
             out = self.io.streams.get("modeval_shadow")
             if out is not None:
                 out.write_sum(sh.modeval, atime=atime, trigger=trigger)

@@ -152,7 +152,7 @@ class DmStepWatch:
     frames : int
         Frames to watch; :meth:`result` then says ``first_step_um`` (the switch's frame), ``max_step_um`` (all
         watched frames) and ``typical_step_um`` (median over the last half: the loop's own frame-to-frame motion,
-        the scale a step is judged against).
+        the scale a step is judged against), and ``switch_step_um`` (:meth:`counterfactual`).
     """
 
     def __init__(self, loop_cmd: np.ndarray, frames: int) -> None:
@@ -160,6 +160,16 @@ class DmStepWatch:
         self.frames = max(2, int(frames))
         self.steps: list[float] = []
         self._diff = np.empty_like(self.prev)
+        self.switch_step_um: float | None = None
+
+    def counterfactual(self, m2c: np.ndarray, gain_mult: np.ndarray, used_nm: np.ndarray, old_nm: np.ndarray) -> None:
+        """The switch's own step, once, on the first frame the engine left ran on as the shadow: the DM
+        difference between this frame's update and the one the old engine would have made from the same state
+        on the same frame, ``max |M2C (gain_mult (used - old))|`` (``used``: the reconstruction the loop
+        integrated, the ramp's share in it). Unlike the posted steps it holds nothing of the loop's own motion."""
+        if self.switch_step_um is None:
+            d = gain_mult.astype(np.float64) * (used_nm.astype(np.float64) - old_nm.astype(np.float64))
+            self.switch_step_um = float(np.max(np.abs(m2c.astype(np.float64) @ d)))
 
     def note(self, loop_cmd: np.ndarray) -> bool:
         """One posted frame; True once ``frames`` were watched."""
@@ -171,7 +181,8 @@ class DmStepWatch:
     def result(self) -> dict:
         s = np.asarray(self.steps)
         return {"first_step_um": float(s[0]), "max_step_um": float(s.max()),
-                "typical_step_um": float(np.median(s[len(s) // 2:])), "frames_watched": len(s)}
+                "typical_step_um": float(np.median(s[len(s) // 2:])), "frames_watched": len(s),
+                "switch_step_um": self.switch_step_um}
 
 
 class HandoverRamp:

@@ -187,6 +187,11 @@ def test_a_bumpless_handover_steps_the_dm_by_the_mismatch_share_of_one_ramp_fram
         assert measured["bumpless"] is bumpless and measured["frames_watched"] == ramp + 100
         np.testing.assert_allclose(measured["max_step_um"], largest, rtol=1e-4, atol=3 * noise)
         assert measured["typical_step_um"] < 0.05 * largest
+        # the switch's own first-frame step against the engine left (the shadow on that frame): gain x mismatch
+        # plain, the 1/ramp share of the whole move bumpless: what was predicted
+        np.testing.assert_allclose(measured["switch_step_um"], 0.4 * total if not bumpless else total / ramp,
+                                   rtol=0.03)
+        np.testing.assert_allclose(measured["switch_step_um"], r["predicted_step_um"], rtol=0.03)
         if bumpless:
             assert largest <= total / ramp + 3 * noise
             assert largest >= 0.95 * total / ramp  # it moves at that rate (not slower)
