@@ -137,6 +137,10 @@ def _budget_parser(sub) -> None:
     b.add_argument("--seed", type=int, default=1)
     b.add_argument("--gain", type=float, default=0.4, help="loop gain when --gains-from does not give one")
     b.add_argument("--gains-from", help="closed_loop.json of `rtc eval closed-loop`: its best gain per system")
+    b.add_argument("--predictor", action="store_true", help="each system also with the daemon's predictive "
+                   "control (fitted at frame --settle - 100 on the pseudo-open loop before): its servo-lag term")
+    b.add_argument("--wind", type=float, default=0.0, metavar="M_S",
+                   help="every turbulence layer at this speed, m/s (default: the config's profile)")
 
 
 def _noise_parser(sub) -> None:
@@ -260,7 +264,7 @@ def _budget(a: argparse.Namespace):
 
     return run_budget(a.sim, a.out, systems=a.systems, magnitude=a.magnitude, seed=a.seed, gain=a.gain,
                       gains_from=a.gains_from, frames=a.frames, settle=a.settle, models=a.models,
-                      progress=not a.quiet)
+                      progress=not a.quiet, predictor=a.predictor, wind_m_s=a.wind)
 
 
 def _noise(a: argparse.Namespace):

@@ -92,15 +92,19 @@ def measured_tf(num: np.ndarray, den: np.ndarray, frame_rate_hz: float) -> dict:
 
 
 def error_budget(bench_factory, system_engine: Any, modulated: bool, *, gain: float, leak: float = 0.01,
-                 frames: int = 3000, settle: int = 500, gain_factors: np.ndarray | None = None) -> dict[str, Any]:
+                 frames: int = 3000, settle: int = 500, gain_factors: np.ndarray | None = None,
+                 predict_at: int | None = None) -> dict[str, Any]:
     """The four terms and the transfer functions of one system (see the module docstring).
 
-    ``bench_factory(noiseless: bool)`` builds the bench (same seed and turbulence each call).
+    ``bench_factory(noiseless: bool)`` builds the bench (same seed and turbulence each call). ``predict_at``:
+    every run with the daemon's predictive control fitted at that frame on its own pseudo-open loop (the
+    oracle's: the true disturbance), so the servo-lag term is the predictor's.
     """
     from rtc.offline.loopsim import engine_reconstructor, oracle_reconstructor, simulate
 
     n = system_engine.n_modes
-    kw = dict(gain=gain, leak=leak, gain_factors=gain_factors, frames=frames, settle=settle, record=True)
+    kw = dict(gain=gain, leak=leak, gain_factors=gain_factors, frames=frames, settle=settle, record=True,
+              predict_at=predict_at)
     b_oracle = bench_factory(True)
     oracle = simulate(b_oracle, modulated, oracle_reconstructor(b_oracle, n), n, **kw)
     clean = simulate(bench_factory(True), modulated, engine_reconstructor(system_engine), n, **kw)
@@ -126,7 +130,9 @@ def error_budget(bench_factory, system_engine: Any, modulated: bool, *, gain: fl
             "aliasing_reconstruction_nm": round(alias, 1), "noise_nm": round(noise, 1),
             "total_nm": round(total, 1), "measured_total_nm": round(math.sqrt(_ms(noisy.resid_rms_nm)), 1),
             "strehl_long": round(noisy.strehl_long, 4), "rtf": rtf, "rtf_oracle": rtf_oracle, "ntf": ntf,
-            "theory": theory}
+            "theory": theory, **({} if predict_at is None else {
+                "predictor_driven_oracle": oracle.predictor["driven"], "predictor_driven": noisy.predictor["driven"],
+                "predict_at": predict_at})}
 
 
 def plot_transfer_functions(results: dict[str, dict], path: str | Path, title: str) -> None:
@@ -149,7 +155,8 @@ def plot_transfer_functions(results: dict[str, dict], path: str | Path, title: s
                 ax.loglog(o["f_hz"][1:], np.mean(o["tf"], axis=0)[1:], color="0.4", lw=1, ls=":",
                           label="oracle sensor (control law alone), all modes")
             ax.loglog(m["f_hz"][1:], r["theory"][key][1:], "k--", lw=1.2,
-                      label=f"integrator g={r['gain']:g}, {r['theory']['delay_frames_discrete']}-frame delay")
+                      label=f"integrator g={r['gain']:g}, {r['theory']['delay_frames_discrete']}-frame delay"
+                      + (" (theory without the predictor)" if r.get("predict_at") is not None else ""))
             ax.set_xlabel("temporal frequency (Hz)")
             ax.set_ylabel(label)
             ax.set_title(f"{name}: {label}", fontsize=9)
@@ -182,19 +189,23 @@ def gains_from_sweep(rows: Iterable[dict], magnitude: float) -> dict[str, tuple[
 
 def budget_table(results: dict[str, dict]) -> str:
     """One row per term of :data:`TERMS`, one column per system (``diverged`` where its loop diverged)."""
-    lines = [f"{'term':<28}" + "".join(f"{s:>16}" for s in results)]
+    w = max([16] + [len(s) + 2 for s in results])
+    lines = [f"{'term':<28}" + "".join(f"{s:>{w}}" for s in results)]
     for k in TERMS:
-        lines.append(f"{k:<28}" + "".join(f"{r.get(k, 'diverged')!s:>16}" for r in results.values()))
+        lines.append(f"{k:<28}" + "".join(f"{r.get(k, 'diverged')!s:>{w}}" for r in results.values()))
     return "\n".join(lines)
 
 
 def run_budget(sim: str, out: str | Path, *, systems: str | Iterable[str] = "cnn-unmod,linear-mod",
                magnitude: float = 8.0, seed: int = 1, gain: float = 0.4, gains_from: str | Path | None = None,
-               frames: int = 3000, settle: int = 500, models: str = "", progress: bool = True) -> EvalReport:
+               frames: int = 3000, settle: int = 500, models: str = "", progress: bool = True,
+               predictor: bool = False, wind_m_s: float = 0.0) -> EvalReport:
     """The error budget of each system at ``magnitude`` (three runs each, same seed), at the working point
     ``gains_from`` (a ``closed_loop.json``, :func:`gains_from_sweep`) chose for it, else at ``gain`` with every
     mode controlled at the config's rate: the table, ``OUT/budget.json`` (without the transfer functions) and
-    ``OUT/transfer_functions.png``. ``progress``: one line per system on stderr."""
+    ``OUT/transfer_functions.png``. ``progress``: one line per system on stderr. ``predictor``: each system
+    also with the daemon's predictive control, fitted at frame ``settle - 100`` on the frames before (a column
+    ``<system> + predictor``). ``wind_m_s``: every layer at this speed (0: the config's profile)."""
     from rtc.offline.closed_loop import SYSTEMS, load_system, modal_gain_factors
     from sim_hw import build_bench, load_sim_config
 
@@ -203,9 +214,16 @@ def run_budget(sim: str, out: str | Path, *, systems: str | Iterable[str] = "cnn
         check_arguments(["--systems from cnn-unmod, linear-mod, linear-unmod; --frames - --settle >= 256"])
     chosen = gains_from_sweep(json.loads(Path(gains_from).read_text()), magnitude) if gains_from else {}
 
+    if predictor and settle - 100 < 200:
+        check_arguments(["--predictor fits on the frames before --settle - 100: give --settle >= 300"])
+
     def bench_factory(rate: float):
         def factory(noiseless: bool):
-            return build_bench(load_sim_config(sim, bench_overrides(magnitude, noiseless, rate)), seed)
+            over = bench_overrides(magnitude, noiseless, rate)
+            if wind_m_s:
+                n_layers = len(load_sim_config(sim).atmosphere.wind_speeds_m_s)
+                over.setdefault("atmosphere", {})["wind_speeds_m_s"] = [float(wind_m_s)] * n_layers
+            return build_bench(load_sim_config(sim, over), seed)
         return factory
 
     results = {}
@@ -215,16 +233,20 @@ def run_budget(sim: str, out: str | Path, *, systems: str | Iterable[str] = "cnn
         if progress:
             print(f"- {s}: gain {g:g}, high-order factor {ho:g}, modes controlled {cut:g}"
                   + (f", {rate:g} Hz" if rate else "") + f" (3 runs of {frames} frames)", file=sys.stderr)
-        results[s] = error_budget(bench_factory(rate), engine, SYSTEMS[s][1], gain=g, frames=frames, settle=settle,
-                                  gain_factors=modal_gain_factors(engine.n_modes, ho, cut))
-        results[s] |= {"gain": g, "ho_factor": ho, "controlled": cut, "frame_rate_hz": rate or None}
+        for label, at in [(s, None)] + ([(f"{s} + predictor", settle - 100)] if predictor else []):
+            results[label] = error_budget(bench_factory(rate), engine, SYSTEMS[s][1], gain=g, frames=frames,
+                                          settle=settle, gain_factors=modal_gain_factors(engine.n_modes, ho, cut),
+                                          predict_at=at)
+            results[label] |= {"gain": g, "ho_factor": ho, "controlled": cut, "frame_rate_hz": rate or None}
     plain = {s: {k: v for k, v in r.items() if k not in ARRAYS} for s, r in results.items()}
-    data = {"sim": sim, "magnitude": magnitude, "seed": seed, "frames": frames, "settle": settle, "systems": plain}
-    title = (f"Transfer functions, {sim}, magnitude {magnitude:g}, seed {seed}, "
+    data = {"sim": sim, "magnitude": magnitude, "seed": seed, "frames": frames, "settle": settle,
+            "wind_m_s": wind_m_s or None, "systems": plain}
+    wind = f", wind {wind_m_s:g} m/s" if wind_m_s else ""
+    title = (f"Transfer functions, {sim}, magnitude {magnitude:g}, seed {seed}{wind}, "
              f"{rates_text(sorted({r['frame_rate_hz'] or 0.0 for r in results.values()}))}, "
              f"{frames - settle} frames")
     out = Path(out)
     figure = Figure(out / "transfer_functions.png", lambda p: plot_transfer_functions(results, p, title))
-    text = (f"error budget, {sim}, magnitude {magnitude:g}, seed {seed}, nm rms (Strehl at 1.6 µm)\n"
+    text = (f"error budget, {sim}, magnitude {magnitude:g}, seed {seed}{wind}, nm rms (Strehl at 1.6 µm)\n"
             + budget_table(results))
     return EvalReport(text, data, out / "budget.json", (figure,), name_figures=False)

@@ -60,6 +60,8 @@ class LoopResult:
     """Segmented (ELT-toy) pupil: rms over the six petals of their mean residual, piston removed, per frame."""
     open_loop_petal_rms_nm: list[float] = field(default_factory=list)
     """The same of the open-loop turbulence (+ low-wind effect), every ``strehl_every`` frames."""
+    predictor: dict | None = None
+    """``predict_at``: the fit's summary (:meth:`rtc.daemon.loop.predictor.FitReport.summary`)."""
 
     def summary(self) -> dict[str, Any]:
         res = float(np.median(self.resid_rms_nm)) if self.resid_rms_nm and not self.diverged else math.inf
@@ -132,7 +134,7 @@ def simulate(bench: Any, modulated: bool, reconstruct: Reconstructor, n_modes: i
              leak: float = 0.01, gain_factors: np.ndarray | None = None, frames: int = 2000, settle: int = 500,
              record: bool = False, strehl_every: int = 10, zeropoint: np.ndarray | None = None,
              science_opd_nm: np.ndarray | None = None, tracker: Any = None, loop_cfg: Any = None,
-             record_dm: bool = False) -> LoopResult:
+             record_dm: bool = False, predict_at: int | None = None) -> LoopResult:
     """Run the loop for ``frames`` frames; Strehl and statistics over the frames after ``settle``.
 
     ``zeropoint`` (nm per mode) is the controller's target for the measurement; ``science_opd_nm`` ((N, N) nm) is
@@ -142,13 +144,17 @@ def simulate(bench: Any, modulated: bool, reconstruct: Reconstructor, n_modes: i
     (a :class:`rtc.daemon.process.config.LoopConfig`): the kernel of that loop (its controller, interlocks,
     DM stroke, and the operator's tools it turns on: optical-gain tracking, pseudo-open loop and predictor, run
     in the kernel as in the daemon; ``gain`` and ``leak`` are then the config's); ``record_dm``: keep every
-    frame's DM command.
+    frame's DM command. ``predict_at``: the daemon's predictive control (``[predictor]`` defaults, the bench's
+    delay) on the pseudo-open loop of the frames before this one, fitted at this frame (``rtc ctl predictor fit``)
+    and driving from the next (``predictor on``); its fit's summary in :attr:`LoopResult.predictor`.
     """
     from sim_hw.science import residual_rms_nm
     from sim_hw.timeline import Timeline
 
     kernel = _kernel(bench, reconstruct, n_modes, gain, leak, loop_cfg)
     ctrl = kernel.controller
+    if predict_at is not None:
+        _attach_predictor(kernel, bench, n_modes, predict_at)
     if tracker is not None and kernel.og is not None:
         raise ValueError("simulate: tracker= and the loop config's og_tracking.enabled both dither the loop; "
                          "give one")
@@ -176,6 +182,10 @@ def simulate(bench: Any, modulated: bool, reconstruct: Reconstructor, n_modes: i
         out.dm_commands = np.zeros((frames,) + kernel.channels.total.shape, np.float32)
     engine_sensor = isinstance(reconstruct, EngineSensor)
     for k in range(frames):
+        if k == predict_at:
+            report = kernel.predictor.fit(kernel.ring.latest(predict_at))
+            kernel.predictor.set_enabled(True)
+            out.predictor = report.summary()
         f = tl.next_frame()
         if tracker is not None:
             kernel.probe = tracker.probe(f.index)
@@ -226,6 +236,20 @@ def simulate(bench: Any, modulated: bool, reconstruct: Reconstructor, n_modes: i
                 out.oob_rms_nm.append(math.sqrt(max(ol_rms**2 - float(inband @ inband), 0.0)))
     out.strehl_long = sci.strehl_long
     return out
+
+
+def _attach_predictor(kernel: Any, bench: Any, n_modes: int, frames: int) -> None:
+    """The daemon's pseudo-open loop, a ring of ``frames`` and an unfitted predictor, on the bench's delay."""
+    from rtc.daemon.loop.modal_gains import PseudoOpenLoop
+    from rtc.daemon.loop.pol_ring import PolRing
+    from rtc.daemon.loop.predictor import Predictor, PredictorConfig
+
+    if kernel.pol is not None:
+        raise ValueError("simulate: predict_at= and a loop config with a POL ring both attach a predictor; give one")
+    t = bench.cfg.timing
+    kernel.attach_pol(PseudoOpenLoop(n_modes, delay_frames=t.loop_delay_frames, substeps=t.substeps),
+                      PolRing(frames, n_modes),
+                      Predictor(n_modes, PredictorConfig(delay_frames=t.loop_delay_frames, substeps=t.substeps)))
 
 
 def _kernel(bench: Any, reconstruct: Reconstructor, n_modes: int, gain: float, leak: float, loop_cfg: Any):

@@ -244,3 +244,34 @@ def test_lockstep_without_a_loop_says_what_it_waits_for(shm, caplog):
     assert len(said) == 1 and "no loop has answered yet" in said[0] and "timing.dm_timeout_s" in said[0]
     status = [r.getMessage() for r in caplog.records if r.getMessage().startswith("frame ")]
     assert status and all("waiting 0.05 s per frame for a DM command" in m for m in status)
+
+
+def test_the_summary_is_the_long_exposure_from_settle_with_the_science_path_ncpa(shm, tmp_path):
+    """No turbulence, DM flat: the on-axis Strehl is the NCPA's alone, exp(-(2 pi sigma / lambda)^2) to a few
+    1e-3 (Marechal is exact to second order), and 1 without it; the long exposure counts the frames after
+    --settle only."""
+    from sim_hw.science import ncpa_map
+
+    out = {}
+    for ncpa in (0.0, 60.0):
+        path = tmp_path / f"summary{ncpa:g}.json"
+        p = _spawn("small", "--clock", "realtime", "--frames", "30", "--settle", "10", "--summary", str(path),
+                   "--set", "atmosphere.enabled=false", "--set", f"science.ncpa_nm={ncpa}", "--no-truth")
+        _, err = p.communicate(timeout=120)
+        assert p.returncode == 0, err
+        out[ncpa] = __import__("json").loads(path.read_text())
+    flat, aberrated = out[0.0], out[60.0]
+    assert (flat["frames"], flat["settle"]) == (20, 10) and aberrated["ncpa_nm"] == 60.0
+    assert flat["strehl_long"] == pytest.approx(1.0, abs=1e-6)
+    lam = aberrated["wavelength_nm"]
+    assert aberrated["strehl_long"] == pytest.approx(np.exp(-(2 * np.pi * 60.0 / lam) ** 2), abs=3e-3)
+    assert abs(aberrated["pointing_lambda_over_d"]) < 1e-3  # the map is tip-tilt free: no pointing offset
+    m = np.ones((40, 40), bool)
+    a, b = ncpa_map(m, 10.0, 3.0, 0), ncpa_map(m, 10.0, 3.0, 1)
+    assert np.sqrt(np.mean(a[m] ** 2)) == pytest.approx(10.0) and not np.allclose(a, b)  # seeded, scaled
+
+
+def test_settle_must_leave_frames_to_measure(shm):
+    p = _spawn("small", "--frames", "10", "--settle", "10")
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 2 and "--settle" in err

@@ -95,3 +95,22 @@ def test_budget_table_has_a_row_per_term_and_says_diverged():
     assert lines[0].split() == ["term", "linear-mod", "cnn-unmod"]
     assert [ln.split()[0] for ln in lines[1:]] == list(TERMS)
     assert lines[1].split()[1:] == ["1.5", "diverged"]
+
+
+def test_the_predictor_lowers_the_servo_lag_term_in_fast_frozen_flow(tmp_path_factory, monkeypatch):
+    """Every layer at 30 m/s: the oracle loop (the true modes, no noise) lags by the delay alone, which the
+    daemon's predictor, fitted on that loop's pseudo-open loop, predicts away in part."""
+    monkeypatch.setenv("UPWFS_CACHE_DIR", str(tmp_path_factory.getbasetemp() / "upwfs-cache"))
+    from rtc.offline.closed_loop import load_system
+    from sim_hw import build_bench, load_sim_config
+
+    def factory(noiseless):
+        over = {"photons": {"magnitude": 8.0}, "atmosphere": {"wind_speeds_m_s": [30.0] * 7}}
+        return build_bench(load_sim_config("small", over | ({"camera": {"model": "noiseless"}} if noiseless
+                                                           else {})), 1)
+
+    engine = load_system("cnn-unmod", "small")
+    plain = error_budget(factory, engine, False, gain=0.5, frames=1600, settle=900)
+    pred = error_budget(factory, engine, False, gain=0.5, frames=1600, settle=900, predict_at=800)
+    assert pred["predictor_driven_oracle"] > 10 and pred["predict_at"] == 800
+    assert pred["servo_lag_nm"] < 0.85 * plain["servo_lag_nm"], (pred["servo_lag_nm"], plain["servo_lag_nm"])
