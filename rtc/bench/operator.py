@@ -43,6 +43,9 @@ from rtc.paths import MODELS_DIR
 __all__ = ["OperatorConfig", "tuning_cases", "report_cases", "run_operator", "tables", "main"]
 
 GROUPS = ("og", "gains", "predictor", "shadow", "handover")
+SWEEP_SETS = ("dm.stroke_um=0.0",)
+"""Every case: no DM-saturation interlock (a sweep compares Strehl, and a trip would end the run's loop); the
+simulated DM still clips at its stroke."""
 
 
 @dataclass(frozen=True)
@@ -68,6 +71,7 @@ class OperatorConfig:
     og_window: int = 400
     og_amplitude_nm: float = 5.0
     push_pull: bool = True
+    push_pull_maps: int = 8          # residual maps the push-pull gains average (each: 2 x n_modes frames)
 
     def check(self) -> None:
         bad = [g for g in self.groups if g not in GROUPS]
@@ -90,20 +94,27 @@ def _ring(cfg: OperatorConfig) -> str:
 
 
 def tuning_cases(cfg: OperatorConfig) -> list[OperatorCase]:
-    """The scalar-gain scan on the tuning seeds: every system at every magnitude a group uses."""
+    """The scalar-gain scan on the tuning seeds: every system at every magnitude a group uses, and, for the og
+    group, the tracked loop too (its compensation divides the designed gain by g: it has its own best gain)."""
     mags = {cfg.magnitude} | (set(cfg.gain_magnitudes) if "gains" in cfg.groups else set()) | \
         (set(cfg.handover_magnitudes) if "handover" in cfg.groups else set())
     systems = set(cfg.systems) | ({"cnn"} if {"shadow", "handover"} & set(cfg.groups) else set())
-    return [OperatorCase("tune", s, "scalar", seed, m, g) for s in sorted(systems) for m in sorted(mags)
-            for g in cfg.gains for seed in cfg.tune_seeds]
+    cases = [OperatorCase("tune", s, "scalar", seed, m, g, loop_sets=SWEEP_SETS) for s in sorted(systems)
+             for m in sorted(mags) for g in cfg.gains for seed in cfg.tune_seeds]
+    if "og" in cfg.groups:
+        cases += [OperatorCase("tune", s, "og", seed, cfg.magnitude, g, loop_sets=SWEEP_SETS + _og_sets(cfg, True))
+                  for s in sorted(cfg.systems) for g in cfg.gains for seed in cfg.tune_seeds]
+    return cases
 
 
-def best_gains(rows: list[dict]) -> dict[tuple[str, float], float]:
-    """(system, magnitude) -> the gain of the best mean Strehl over the tuning seeds."""
-    by: dict[tuple[str, float], dict[float, list[float]]] = {}
+def best_gains(rows: list[dict]) -> dict[tuple[str, float, str], float]:
+    """(system, magnitude, tuned loop: "scalar" or "og") -> the gain of the best mean Strehl over the tuning
+    seeds."""
+    by: dict[tuple[str, float, str], dict[float, list[float]]] = {}
     for r in rows:
         if r["group"] == "tune":
-            by.setdefault((r["system"], r["magnitude"]), {}).setdefault(r["gain"], []).append(r["strehl_long"])
+            key = (r["system"], r["magnitude"], r["variant"])
+            by.setdefault(key, {}).setdefault(r["gain"], []).append(r["strehl_long"])
     return {k: max(v, key=lambda g: float(np.mean(v[g]))) for k, v in by.items()}
 
 
@@ -113,42 +124,46 @@ def report_cases(cfg: OperatorConfig, gains: dict[tuple[str, float], float]) -> 
     m = cfg.magnitude
     for seed in cfg.seeds:
         for s in cfg.systems:
-            g = gains[(s, m)]
+            g = gains[(s, m, "scalar")]
             if "og" in cfg.groups:
-                base = OperatorCase("og", s, "off", seed, m, g)
-                out += [base, replace(base, variant="dither", loop_sets=_og_sets(cfg, False)),
-                        replace(base, variant="on", loop_sets=_og_sets(cfg, True))]
+                base = OperatorCase("og", s, "off", seed, m, g, loop_sets=SWEEP_SETS)
+                on = replace(base, variant="on", gain=gains[(s, m, "og")], loop_sets=SWEEP_SETS + _og_sets(cfg, True))
+                out += [base, replace(base, variant="dither", loop_sets=SWEEP_SETS + _og_sets(cfg, False)), on]
                 for pert in [{"ncpa_nm": v} for v in cfg.ncpa_nm] + [{"dm_shift": cfg.dm_shift}]:
-                    out += [replace(base, **pert), replace(base, variant="on", loop_sets=_og_sets(cfg, True),
-                                                           push_pull=cfg.push_pull, **pert)]
+                    out += [replace(base, **pert),
+                            replace(on, push_pull=cfg.push_pull_maps if cfg.push_pull else 0, **pert)]
             if "gains" in cfg.groups:
                 for mag in cfg.gain_magnitudes:
-                    base = OperatorCase("gains", s, "scalar", seed, mag, gains[(s, mag)], loop_sets=(_ring(cfg),))
+                    base = OperatorCase("gains", s, "scalar", seed, mag, gains[(s, mag, "scalar")],
+                                        loop_sets=SWEEP_SETS + (_ring(cfg),))
                     out += [base, replace(base, variant="optimised",
                                           actions=(Action(cfg.fit_frames + 50, "gains"),))]
             if "predictor" in cfg.groups:
                 for w in cfg.winds_m_s:
-                    base = OperatorCase("predictor", s, "integrator", seed, m, g, wind_m_s=w, loop_sets=(_ring(cfg),))
+                    base = OperatorCase("predictor", s, "integrator", seed, m, g, wind_m_s=w,
+                                        loop_sets=SWEEP_SETS + (_ring(cfg),))
                     out += [base, replace(base, variant="predictor",
                                           actions=(Action(cfg.fit_frames + 50, "predictor"),))]
-        g = gains.get(("cnn", m))
+        g = gains.get(("cnn", m, "scalar"))
         if g is None:
             continue
         half = cfg.settle + (cfg.frames - cfg.settle) // 2
         stats_ring = f"control.stats_ring={max(16, (cfg.frames - cfg.settle) // 2 - 100)}"
         if "shadow" in cfg.groups:
             for shadow in ("linear_unmod", "cnn"):
-                out.append(OperatorCase("shadow", "cnn", shadow, seed, m, g, loop_sets=(stats_ring,), actions=(
-                    Action(half - 50, "stats", label="stats_off"), Action(half, "shadow", _model(cfg, shadow)),
-                    Action(cfg.frames - 50, "stats", label="stats_on"))))
+                out.append(OperatorCase("shadow", "cnn", shadow, seed, m, g, loop_sets=SWEEP_SETS + (stats_ring,),
+                                        actions=(Action(half - 50, "stats", label="stats_off"),
+                                                 Action(half, "shadow", _model(cfg, shadow)),
+                                                 Action(cfg.frames - 50, "stats", label="stats_on"))))
         if "handover" in cfg.groups:
+            shadow = f"shadow.path={json.dumps(_model(cfg, 'linear_unmod'))}"
             for mode in ("plain", "bumpless"):
                 for mag in cfg.handover_magnitudes:
-                    out.append(OperatorCase("handover", "cnn", mode, seed, mag, gains[("cnn", mag)], loop_sets=(
-                        "handover.max_step_um=10.0", f"shadow.path={json.dumps(_model(cfg, 'linear_unmod'))}"),
-                        actions=(Action(cfg.settle, "handover", mode, label="handover_1"),
-                                 Action(cfg.settle + 250, "watch", label="watch_1"),
-                                 Action(cfg.settle + 300, "handover", mode, label="handover_2"))))
+                    out.append(OperatorCase("handover", "cnn", mode, seed, mag, gains[("cnn", mag, "scalar")],
+                                            loop_sets=SWEEP_SETS + ("handover.max_step_um=10.0", shadow),
+                                            actions=(Action(cfg.settle, "handover", mode, label="handover_1"),
+                                                     Action(cfg.settle + 250, "watch", label="watch_1"),
+                                                     Action(cfg.settle + 300, "handover", mode, label="handover_2"))))
     return out
 
 
@@ -205,8 +220,10 @@ def tables(rows: list[dict], cfg: OperatorConfig) -> tuple[str, list[dict]]:
     paired difference, its standard error and the number of seeds)."""
     report = [r for r in rows if r["group"] != "tune"]
     gains = best_gains(rows)
-    lines = [f"scalar gains tuned on seeds {', '.join(map(str, cfg.tune_seeds))} over {', '.join(map(str, cfg.gains))}: "
-             + ", ".join(f"{s} m{m:g} -> {g:g}" for (s, m), g in sorted(gains.items())),
+    lines = [f"loop gains tuned on seeds {', '.join(map(str, cfg.tune_seeds))} over {', '.join(map(str, cfg.gains))}: "
+             + ", ".join(f"{s} m{m:g}{'' if v == 'scalar' else ' tracked'} -> {g:g}"
+                         for (s, m, v), g in sorted(gains.items())),
+             "the DM-saturation interlock is off in every run (dm.stroke_um = 0; the simulated DM still clips)",
              f"reported on seeds {', '.join(map(str, cfg.seeds))}; on-axis long-exposure Strehl at "
              f"{rows[0].get('wavelength_nm', float('nan')) if rows else float('nan'):g} nm over frames "
              f"{cfg.settle}-{cfg.frames}; +- standard error of the paired difference over the seeds"]
@@ -230,8 +247,10 @@ def tables(rows: list[dict], cfg: OperatorConfig) -> tuple[str, list[dict]]:
                              + "".join(f" {v:>16.4g}" for v in ex.values()))
                 out.append({"group": group, "system": system, "condition": label, "off": off, "on": on,
                             "strehl_off": mo, "strehl_on": mn, "difference": d, "standard_error": se, "seeds": n,
-                            **ex, "per_seed": {v: {r["seed"]: r["strehl_long"] for r in rs if r["variant"] == v}
-                                               for v in (off, on)}})
+                            **ex, "figures": ", ".join(f"{_NAMES.get(k, k)} {v:.3g}" for k, v in ex.items()
+                                                       if np.isfinite(v)),
+                            "per_seed": {v: {r["seed"]: r["strehl_long"] for r in rs if r["variant"] == v}
+                                         for v in (off, on)}})
 
     m = cfg.magnitude
     if "og" in cfg.groups:
@@ -254,6 +273,12 @@ def tables(rows: list[dict], cfg: OperatorConfig) -> tuple[str, list[dict]]:
     return "\n".join(lines), out
 
 
+_NAMES = {"og_mean": "tracked g (mean)", "push_pull_og_mean": "push-pull g (mean)",
+          "og_tracked_minus_push_pull_rms": "rms(tracked - push-pull)", "expected_residual_nm": "expected residual nm",
+          "predictor_driven": "modes predicted", "ho_rms_nm_median": "high-order nm", "tt_rms_nm_median": "tip-tilt nm"}
+"""How the tables' extra figures are named in the JSON's ``figures`` text."""
+
+
 def _latency_lines(report: list[dict], out: list[dict]) -> list[str]:
     rs = [r for r in report if r["group"] == "shadow"]
     if not rs:
@@ -269,7 +294,12 @@ def _latency_lines(report: list[dict], out: list[dict]) -> list[str]:
         lines.append(f"{v:<14} {row['latency_off_median_us']:>11.1f} {row['latency_on_median_us']:>10.1f} "
                      f"{row['latency_off_p99_us']:>9.1f} {row['latency_on_p99_us']:>8.1f} {row['shadow_runs']:>6.0f} "
                      f"{row['shadow_skipped']:>8.0f} {row['shadow_cost_us']:>8.1f} {len(sel):>3}")
-        out.append({"group": "shadow", "system": "cnn", "condition": f"shadow {v}", "seeds": len(sel), **row})
+        out.append({"group": "shadow", "system": "cnn", "condition": f"shadow {v}", "off": "no shadow",
+                    "on": "shadow", "seeds": len(sel), **row, "figures": (
+                        f"latency median {row['latency_off_median_us']:.1f} -> {row['latency_on_median_us']:.1f} us, "
+                        f"p99 {row['latency_off_p99_us']:.1f} -> {row['latency_on_p99_us']:.1f} us; shadow "
+                        f"{row['shadow_cost_us']:.0f} us, skipped {row['shadow_skipped']:.0f} of "
+                        f"{row['shadow_runs'] + row['shadow_skipped']:.0f}")})
     return lines
 
 
@@ -295,7 +325,9 @@ def _handover_lines(report: list[dict], out: list[dict]) -> list[str]:
             lines.append(f"{label:<30} {switch:>14} {row['switch_step_um']:>9.4f} {row['predicted_step_um']:>10.4f} "
                          f"{row['typical_step_um']:>8.4f} {row['strehl_long']:>7.4f} {len(sel):>3}")
             out.append({"group": "handover", "system": "cnn", "condition": f"{label}: {switch}", "seeds": len(sel),
-                        **row})
+                        **row, "figures": f"switch step {row['switch_step_um']:.4f} um (predicted "
+                                          f"{row['predicted_step_um']:.4f}), the loop's typical step "
+                                          f"{row['typical_step_um']:.4f} um"})
     return lines
 
 
@@ -324,6 +356,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--fit-frames", type=int, default=d.fit_frames,
                    help=f"POL ring length, and the frames the tools are fitted on (default {d.fit_frames})")
     p.add_argument("--no-push-pull", action="store_true", help="skip the push-pull optical gains of the og group")
+    p.add_argument("--push-pull-maps", type=int, default=d.push_pull_maps,
+                   help=f"residual maps per push-pull estimate (default {d.push_pull_maps}; each costs 2 x modes "
+                   "frames: fewer at MagAO-X size)")
     p.add_argument("--out", type=Path, default=Path("operator"), help="rows and logs (default ./operator)")
     p.add_argument("--json", type=Path, default=None, help="write the compared pairs (one object each) and every "
                    "run here")
@@ -336,7 +371,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = OperatorConfig(sim=a.sim, groups=tuple(g for g in a.groups.split(",") if g),
                          systems=tuple(s for s in a.systems.split(",") if s), seeds=a.seeds, tune_seeds=a.tune_seeds,
                          gains=a.gains, frames=a.frames, settle=a.settle, fit_frames=a.fit_frames,
-                         push_pull=not a.no_push_pull)
+                         push_pull=not a.no_push_pull, push_pull_maps=a.push_pull_maps)
     try:
         cfg.check()
     except ValueError as exc:
@@ -359,7 +394,7 @@ def main(argv: list[str] | None = None) -> int:
     if a.json:  # one object per compared pair, each saying the machine and settings; the runs stay in OUT/runs
         a.json.parent.mkdir(parents=True, exist_ok=True)
         stamp = {"machine": info, "settings": {k: str(v) if isinstance(v, Path) else v for k, v in vars(a).items()},
-                 "gains": {f"{s} m{m:g}": g for (s, m), g in best_gains(rows).items()}}
+                 "gains": {f"{s} m{m:g} {v}": g for (s, m, v), g in best_gains(rows).items()}}
         a.json.write_text(json.dumps([{**p, **stamp} for p in pairs], indent=1, default=str))
         print(f"json: {a.json}")
     return 0

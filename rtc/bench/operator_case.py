@@ -68,7 +68,8 @@ class OperatorCase:
     wind_m_s: float = 0.0            # every layer's speed (0: the config's profile)
     loop_sets: tuple[str, ...] = ()
     actions: tuple[Action, ...] = ()
-    push_pull: bool = False          # also measure the optical gains by push-pull at the run's working point
+    push_pull: int = 0               # also measure the optical gains by push-pull at the run's working point, on
+                                     # this many residual maps (0: not)
 
     @property
     def key(self) -> str:
@@ -269,11 +270,13 @@ def _push_pull(case: OperatorCase, sim: str, bench, modulated: bool, got: _Run) 
     engine = load_system(system, sim, str(MODELS_DIR))
     rec = engine_reconstructor(engine)
     n = engine.n_modes
-    maps = working_point_maps(bench, modulated, rec, n, gain=case.gain, zeropoint=got.zeropoint.astype(np.float32))
+    maps = working_point_maps(bench, modulated, rec, n, gain=case.gain, zeropoint=got.zeropoint.astype(np.float32),
+                              n_maps=int(case.push_pull))
     if not len(maps):
         return {"push_pull_failed": True}
     pp = estimate(bench, modulated, rec, n, maps).gains
-    out = {"push_pull_og_mean": round(float(np.mean(pp)), 4), "push_pull_og": [round(float(v), 4) for v in pp]}
+    out = {"push_pull_og_mean": round(float(np.mean(pp)), 4), "push_pull_og": [round(float(v), 4) for v in pp],
+           "push_pull_maps": int(len(maps))}
     og = (got.final.get("og_state") or {}).get("optical_gains")
     if og is not None:
         d = np.asarray(og, np.float64) - pp

@@ -8,8 +8,9 @@ every process it started. A daemon that exits, or a run over its time limit, end
 instead of hanging the demo.
 
 One long-exposure definition (:data:`LONG_EXPOSURE`): the mean of the science PSFs from the settle frame to the
-end, its Strehl the peak of that mean (PSFs normalised to the unaberrated peak). The running curve is the same
-mean taken up to each frame, so its last point *is* the table's value.
+end, its Strehl that mean at the optical axis (the cut-out's centre sample, PSFs normalised to the unaberrated
+peak: on axis, as the simulator's own ``strehl_long``, so a pointing offset counts against it). The running curve
+is the same mean taken up to each frame, so its last point *is* the table's value.
 
 Every case sees the same turbulence and noise (same seed). The open-loop reference of that turbulence is computed
 in-process from the simulator's physics (:func:`open_loop_reference`).
@@ -32,10 +33,16 @@ from rtc.demo.cases import Case, loop_overrides
 from rtc.demo.procs import private_shm_dir, python_rtc, stop_process, wait_for_file
 from rtc.paths import SOURCE_ROOT
 
-__all__ = ["CaseResult", "run_case", "open_loop_reference", "default_settle", "LONG_EXPOSURE"]
+__all__ = ["CaseResult", "run_case", "open_loop_reference", "default_settle", "LONG_EXPOSURE", "on_axis"]
 
 LONG_EXPOSURE = ("mean of the science-camera PSFs (1 every science.decimation frames) from the settle frame to "
-                 "the end; Strehl = peak of that mean PSF (unaberrated peak = 1)")
+                 "the end; Strehl = that mean PSF at the optical axis (unaberrated peak = 1)")
+
+
+def on_axis(psf: np.ndarray) -> float:
+    """A science cut-out at the optical axis: its centre sample (:meth:`sim_hw.science.ScienceCamera.psf`)."""
+    h = psf.shape[0] // 2
+    return float(psf[h, h])
 
 
 def default_settle(frames: int) -> int:
@@ -51,7 +58,7 @@ class CaseResult:
     strehl: list[float] = field(default_factory=list)        # instantaneous, at those frames
     resid_rms_nm: list[float] = field(default_factory=list)
     long_frames: list[int] = field(default_factory=list)     # settled frames: the running long exposure
-    strehl_long: list[float] = field(default_factory=list)   # peak of the mean PSF up to each of them
+    strehl_long: list[float] = field(default_factory=list)   # the mean PSF on axis up to each of them
     psf_sum: np.ndarray | None = None
     psf_count: int = 0
     science_missed: int = 0                                  # science frames the follower did not see
@@ -97,7 +104,7 @@ def _follow_science(stop: threading.Event, res: CaseResult) -> None:
             res.psf_sum = psf.copy() if res.psf_sum is None else res.psf_sum + psf
             res.psf_count += 1
             res.long_frames.append(n)
-            res.strehl_long.append(float(res.psf_sum.max() / res.psf_count))
+            res.strehl_long.append(on_axis(res.psf_sum) / res.psf_count)
 
     while not stop.is_set():
         try:
@@ -274,7 +281,7 @@ def open_loop_reference(config: str, frames: int, seed: int, settle: int | None 
     c = np.asarray(atm.cn2_fractions, float)
     v = np.asarray(atm.wind_speeds_m_s, float) * atm.wind_scale
     return {"frames": ks, "strehl": strehl, "resid_rms_nm": rms,
-            "strehl_long": float(psf_sum.max() / n_long) if n_long else None,
+            "strehl_long": on_axis(psf_sum) / n_long if n_long else None,
             "psf_long": psf_sum / n_long if n_long else None,
             "conditions": {"config": cfg.name, "r0_m": atm.r0_m, "r0_wavelength_nm": atm.r0_wavelength_nm,
                            "outer_scale_m": atm.outer_scale_m, "layers": len(c),

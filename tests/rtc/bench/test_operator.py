@@ -18,10 +18,13 @@ def test_cases_are_tuned_on_some_seeds_and_reported_on_others_each_tool_off_and_
     tune = tuning_cases(cfg)
     assert {c.seed for c in tune} == {1, 2} and {c.gain for c in tune} == {0.3, 0.5}
     assert {(c.system, c.magnitude) for c in tune} == {(s, m) for s in ("cnn", "linear") for m in (4.0, 8.0, 12.0)}
-    rows = [{"group": "tune", "system": c.system, "magnitude": c.magnitude, "gain": c.gain,
-             "strehl_long": c.gain if c.magnitude < 10 else 1 - c.gain} for c in tune]
+    assert {(c.system, c.magnitude) for c in tune if c.variant == "og"} == {("cnn", 8.0), ("linear", 8.0)}
+    assert all("dm.stroke_um=0.0" in c.loop_sets for c in tune)  # no saturation trip ends a run
+    rows = [{"group": "tune", "system": c.system, "magnitude": c.magnitude, "gain": c.gain, "variant": c.variant,
+             "strehl_long": c.gain if c.magnitude < 10 and c.variant == "scalar" else 1 - c.gain} for c in tune]
     gains = best_gains(rows)
-    assert gains[("cnn", 8.0)] == 0.5 and gains[("linear", 12.0)] == 0.3
+    assert gains[("cnn", 8.0, "scalar")] == 0.5 and gains[("linear", 12.0, "scalar")] == 0.3
+    assert gains[("cnn", 8.0, "og")] == 0.3  # the tracked loop has its own best gain
     cases = report_cases(cfg, gains)
     assert {c.seed for c in cases} == {11, 12}
     keys = [c.key for c in cases]
@@ -34,7 +37,9 @@ def test_cases_are_tuned_on_some_seeds_and_reported_on_others_each_tool_off_and_
     ncpa = [c for c in cases if c.ncpa_nm == 100.0 and c.seed == 11 and c.system == "cnn"]
     assert [c.variant for c in ncpa] == ["off", "on"] and ncpa[1].push_pull
     assert any("og_tracking.enabled=true" in s for s in ncpa[1].loop_sets)
-    assert all(c.gain == gains[("cnn", c.magnitude)] for c in cases if c.system == "cnn")
+    assert ncpa[0].gain == 0.5 and ncpa[1].gain == 0.3
+    assert all(c.gain == gains[("cnn", c.magnitude, "scalar")] for c in cases
+               if c.system == "cnn" and c.variant not in ("on",))
     with pytest.raises(ValueError, match="must not share a seed"):
         OperatorConfig(seeds=(1, 11), tune_seeds=(1,)).check()
 
@@ -58,7 +63,7 @@ def test_a_short_run_through_the_daemon_gives_numbers_that_make_physical_sense(t
         assert 0.3 < p["og_mean"] < 1.2 and abs(p["og_mean"] - p["push_pull_og_mean"]) < 0.1
         assert p["og_tracked_minus_push_pull_rms"] < 0.2
     runs = {r.name for r in (out / "runs").glob("*.json")}
-    assert len(runs) == 1 + 9 + 1 + 4  # tuning at 8 and 4, og, hand-overs plain and bumpless at 8 and 4
+    assert len(runs) == 3 + 9 + 4  # tuning (8, 4, 8 tracked), og, hand-overs plain and bumpless at 8 and 4
     hand = {p["condition"]: p for p in pairs if p["group"] == "handover"}
     plain = hand["plain, magnitude 4: linear -> CNN"]
     assert np.isfinite(plain["switch_step_um"]) and plain["switch_step_um"] > 0

@@ -96,7 +96,8 @@ def test_the_figures_and_psfs_are_written(demo_run):
     for name in ("psfs.png", "strehl_vs_time.png", *(f"psf_{r['case']}.npy" for r in summary["cases"])):
         assert (out / name).stat().st_size > 1000, name
     psf = np.load(out / "psf_cnn-unmodulated.npy")
-    assert psf.max() == pytest.approx(_row(summary, "cnn-unmodulated")["strehl_long"], rel=1e-6)
+    h = psf.shape[0] // 2  # the long exposure on the optical axis: the cut-out's centre
+    assert psf[h, h] == pytest.approx(_row(summary, "cnn-unmodulated")["strehl_long"], rel=1e-6)
 
 
 def test_hil_replays_the_recorded_case_bit_exact_and_says_how_many_outputs_it_compared(tmp_path, monkeypatch, capsys):

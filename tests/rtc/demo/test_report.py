@@ -30,7 +30,7 @@ def _result(resid: list[float], settle: int = 100, label: str = "cnn-unmodulated
             res.psf_sum = psf if res.psf_sum is None else res.psf_sum + psf
             res.psf_count += 1
             res.long_frames.append(f)
-            res.strehl_long.append(float(res.psf_sum.max() / res.psf_count))
+            res.strehl_long.append(float(res.psf_sum[8, 8] / res.psf_count))
     return res
 
 
@@ -51,7 +51,7 @@ def test_outcome_says_closed_tripped_diverged_or_failed():
 def test_one_long_exposure_number_in_the_row_the_table_and_summary():
     res = _result([800] + [100 + 10 * np.sin(i) for i in range(39)])
     row = summarise(res, OL, "CNN + unmodulated pyramid")
-    assert row["strehl_long"] == res.strehl_long[-1] == pytest.approx(res.long_psf.max(), rel=1e-12)
+    assert row["strehl_long"] == res.strehl_long[-1] == pytest.approx(res.long_psf[8, 8], rel=1e-12)
     assert row["strehl_short"] == pytest.approx(np.median([s for f, s in zip(res.frames, res.strehl) if f >= 100]))
     text = table([row], OL, "header")
     line = next(ln for ln in text.splitlines() if ln.startswith("cnn-unmodulated "))
