@@ -12,7 +12,8 @@ Groups (``--groups``):
   (gains compensated and zeropoints scaled) and, unperturbed, the dither alone (its own cost); the tracked gains
   against push-pull gains at the working point the run reached (``--push-pull``);
 - ``gains``: at magnitudes 8 and 12, the best scalar gain against the modal gains ``rtc ctl gains optimise``
-  sets from the pseudo-open-loop ring;
+  sets from the pseudo-open-loop ring, built with the optical gains taken as 1 or with those the tracker
+  measures (its dither on, its compensation off);
 - ``predictor``: frozen flow with every layer at 10 and 30 m/s, the integrator against the predictor fitted on
   the ring (``rtc ctl predictor fit``, then ``on``);
 - ``shadow``: the loop's latency (median, p99) with no shadow, then with a shadow engine, in one run;
@@ -136,8 +137,11 @@ def report_cases(cfg: OperatorConfig, gains: dict[tuple[str, float], float]) -> 
                 for mag in cfg.gain_magnitudes:
                     base = OperatorCase("gains", s, "scalar", seed, mag, gains[(s, mag, "scalar")],
                                         loop_sets=SWEEP_SETS + (_ring(cfg),))
-                    out += [base, replace(base, variant="optimised",
-                                          actions=(Action(cfg.fit_frames + 50, "gains"),))]
+                    # optimised on the POL of the loop as it is (optical gains taken as 1), and on the POL with the
+                    # optical gains the tracker measures (its dither on, its compensation off: the gains alone)
+                    opt = replace(base, variant="optimised", actions=(Action(cfg.fit_frames + 50, "gains"),))
+                    out += [base, opt, replace(opt, variant="optimised_og",
+                                               loop_sets=base.loop_sets + _og_sets(cfg, False))]
             if "predictor" in cfg.groups:
                 for w in cfg.winds_m_s:
                     base = OperatorCase("predictor", s, "integrator", seed, m, g, wind_m_s=w,
@@ -262,9 +266,10 @@ def tables(rows: list[dict], cfg: OperatorConfig) -> tuple[str, list[dict]]:
         block("the dither's own cost (no compensation), no perturbation", "og",
               [("none", {"ncpa_nm": 0.0, "dm_shift": 0.0})], "off", "dither")
     if "gains" in cfg.groups:
-        block("modal gains optimised from telemetry against the best scalar gain", "gains",
-              [(f"magnitude {v:g}", {"magnitude": v}) for v in cfg.gain_magnitudes], "scalar", "optimised",
-              ("expected_residual_nm",))
+        for on, how in (("optimised", "optical gains taken as 1"), ("optimised_og", "on the tracked optical gains")):
+            block(f"modal gains optimised from telemetry ({how}) against the best scalar gain", "gains",
+                  [(f"magnitude {v:g}", {"magnitude": v}) for v in cfg.gain_magnitudes], "scalar", on,
+                  ("expected_residual_nm",))
     if "predictor" in cfg.groups:
         block(f"prediction against the integrator, frozen flow, magnitude {m:g}", "predictor",
               [(f"wind {v:g} m/s", {"wind_m_s": v}) for v in cfg.winds_m_s], "integrator", "predictor",

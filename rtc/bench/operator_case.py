@@ -96,6 +96,7 @@ class _Run:
     replies: dict = field(default_factory=dict)
     final: dict = field(default_factory=dict)
     zeropoint: np.ndarray | None = None
+    gain_factors: np.ndarray | None = None
 
 
 def _bench(sim: str, case: OperatorCase):
@@ -206,6 +207,7 @@ def run_case(case: OperatorCase, *, sim: str, frames: int, settle: int, logdir: 
         got.final = client.status()
         got.final["og_state"] = client.og("status")["og"]
         got.zeropoint = np.asarray(client.get("zeropoint"), np.float64)
+        got.gain_factors = np.asarray(client.get("gain_factors"), np.float64)
     finally:
         if client is not None:
             client.close()
@@ -261,7 +263,8 @@ def _tools_row(got: _Run) -> dict[str, Any]:
 
 def _push_pull(case: OperatorCase, sim: str, bench, modulated: bool, got: _Run) -> dict[str, Any]:
     """The optical gains by push-pull (:mod:`rtc.offline.optical_gain`) at the working point of the run: the same
-    reconstructor, gain and final zeropoint, in this process; against the tracked ones."""
+    reconstructor, gain, and final zeropoint and gain factors (the tracker's compensation), in this process;
+    against the tracked ones."""
     from rtc.offline.closed_loop import load_system
     from rtc.offline.loopsim import engine_reconstructor
     from rtc.offline.optical_gain import estimate, working_point_maps
@@ -271,7 +274,7 @@ def _push_pull(case: OperatorCase, sim: str, bench, modulated: bool, got: _Run) 
     rec = engine_reconstructor(engine)
     n = engine.n_modes
     maps = working_point_maps(bench, modulated, rec, n, gain=case.gain, zeropoint=got.zeropoint.astype(np.float32),
-                              n_maps=int(case.push_pull))
+                              n_maps=int(case.push_pull), gain_factors=got.gain_factors.astype(np.float32))
     if not len(maps):
         return {"push_pull_failed": True}
     pp = estimate(bench, modulated, rec, n, maps).gains

@@ -96,9 +96,10 @@ def estimate(bench: Any, modulated: bool, reconstruct: Reconstructor, n_modes: i
 
 def working_point_maps(bench: Any, modulated: bool, reconstruct: Reconstructor, n_modes: int, *, gain: float,
                        leak: float = 0.01, zeropoint: np.ndarray | None = None, n_maps: int = 8, settle: int = 200,
-                       every: int = 25) -> np.ndarray:
+                       every: int = 25, gain_factors: np.ndarray | None = None) -> np.ndarray:
     """Residual OPD maps (R, N, N) nm of the WFS path of a short closed loop, one every ``every`` frames after
-    ``settle`` (decorrelated by the wind); fewer than ``n_maps`` (possibly none) if the loop diverges."""
+    ``settle`` (decorrelated by the wind); fewer than ``n_maps`` (possibly none) if the loop diverges.
+    ``gain_factors``: per-mode factors of ``gain`` (a loop whose gains were compensated)."""
     from rtc.offline.loopsim import simulate
 
     kept: list[np.ndarray] = []
@@ -112,5 +113,5 @@ def working_point_maps(bench: Any, modulated: bool, reconstruct: Reconstructor, 
         return reconstruct(frame)
 
     simulate(bench, modulated, recording, n_modes, gain=gain, leak=leak, frames=settle + every * (n_maps - 1) + 1,
-             settle=settle, zeropoint=zeropoint, strehl_every=every)
+             settle=settle, zeropoint=zeropoint, strehl_every=every, gain_factors=gain_factors)
     return np.stack(kept) if kept else np.zeros((0, bench.n, bench.n), np.float32)

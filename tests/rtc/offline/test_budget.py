@@ -114,3 +114,20 @@ def test_the_predictor_lowers_the_servo_lag_term_in_fast_frozen_flow(tmp_path_fa
     pred = error_budget(factory, engine, False, gain=0.5, frames=1600, settle=900, predict_at=800)
     assert pred["predictor_driven_oracle"] > 10 and pred["predict_at"] == 800
     assert pred["servo_lag_nm"] < 0.85 * plain["servo_lag_nm"], (pred["servo_lag_nm"], plain["servo_lag_nm"])
+
+
+def test_cli_predictor_and_wind_add_a_predictor_column(tmp_path, tmp_path_factory, monkeypatch, capsys):
+    import json
+
+    from rtc.cli.eval import main
+
+    monkeypatch.setenv("UPWFS_CACHE_DIR", str(tmp_path_factory.getbasetemp() / "upwfs-cache"))
+    out = tmp_path / "b"
+    assert main(["budget", "--systems", "linear-unmod", "--magnitude", "6", "--gain", "0.3", "--predictor", "--wind",
+                 "30", "--frames", "700", "--settle", "400", "--out", str(out), "--quiet"]) == 0
+    text = capsys.readouterr().out
+    assert "wind 30 m/s" in text and "linear-unmod + predictor" in text
+    d = json.loads((out / "budget.json").read_text())
+    assert d["wind_m_s"] == 30.0 and d["systems"]["linear-unmod + predictor"]["predict_at"] == 300
+    assert "predict_at" not in d["systems"]["linear-unmod"]
+    assert main(["budget", "--predictor", "--settle", "250", "--out", str(out)]) == 2  # no frames left to fit on
