@@ -327,6 +327,12 @@ def _handover_lines(report: list[dict], out: list[dict]) -> list[str]:
                    for name in ("switch_step_um", "predicted_step_um", "typical_step_um")}
             row["strehl_long"] = float(np.mean([r["strehl_long"] for r in sel]))
             switch = "CNN -> linear" if k == 1 else "linear -> CNN"
+            refused = [r[f"handover_{k}_refused"] for r in sel if r.get(f"handover_{k}_refused")]
+            if refused:
+                lines.append(f"{label:<30} {switch:>14} refused in {len(refused)} of {len(sel)}: {refused[0][:90]}")
+                out.append({"group": "handover", "system": "cnn", "condition": f"{label}: {switch}",
+                            "seeds": len(sel), "figures": f"refused: {refused[0]}"})
+                continue
             lines.append(f"{label:<30} {switch:>14} {row['switch_step_um']:>9.4f} {row['predicted_step_um']:>10.4f} "
                          f"{row['typical_step_um']:>8.4f} {row['strehl_long']:>7.4f} {len(sel):>3}")
             out.append({"group": "handover", "system": "cnn", "condition": f"{label}: {switch}", "seeds": len(sel),

@@ -153,7 +153,7 @@ def run_case(case: OperatorCase, *, sim: str, frames: int, settle: int, logdir: 
     RuntimeError, TimeoutError
         A process exited early or the run did not end in time (its logs in ``logdir``).
     """
-    from rtc.client import LoopClient
+    from rtc.client import CommandRefused, LoopClient
 
     suffix, modulated = SYSTEMS[case.system]
     shm = private_shm_dir("rtc-operator-")
@@ -200,7 +200,11 @@ def run_case(case: OperatorCase, *, sim: str, frames: int, settle: int, logdir: 
             done = client.status()["frames"]
             while todo and done >= todo[0].frame:
                 a = todo.pop(0)
-                got.replies[a.label or a.what] = {"at_frame": int(client.status()["frames"]), **_act(client, a)}
+                at = int(client.status()["frames"])
+                try:
+                    got.replies[a.label or a.what] = {"at_frame": at, **_act(client, a)}
+                except CommandRefused as exc:  # a refusal is a result (a hand-over the shadow cannot support)
+                    got.replies[a.label or a.what] = {"at_frame": at, "refused": exc.error}
             time.sleep(0.02)
         if procs["sim"].returncode != 0:
             raise RuntimeError(f"rtc sim exited with code {procs['sim'].returncode} (see its log)")
@@ -234,10 +238,13 @@ def _tools_row(got: _Run) -> dict[str, Any]:
         out.update(og_windows=int(og["windows"]), og_mean=round(float(g.mean()), 4),
                    og_gains=[round(float(v), 4) for v in g], og_recommend_open=bool(og.get("recommend_open")))
     r = got.replies
-    if "gains" in r:
+    refused = {k: v["refused"] for k, v in r.items() if "refused" in v}
+    if refused:
+        out["refused"] = refused
+    if "gains" in r and "refused" not in r["gains"]:
         out.update(gains_at_frame=r["gains"]["at_frame"], expected_residual_nm=r["gains"]["expected_residual_nm"],
                    expected_residual_old_nm=r["gains"]["expected_residual_old_nm"])
-    if "predictor" in r:
+    if "predictor" in r and "refused" not in r["predictor"]:
         s = r["predictor"]["summary"]
         out.update(predictor_at_frame=r["predictor"]["at_frame"], predictor_driven=int(r["predictor"]["driven"]),
                    held_out_with_predictor_nm=s["err_with_predictor_nm"],
@@ -255,6 +262,9 @@ def _tools_row(got: _Run) -> dict[str, Any]:
     for label in ("handover_1", "handover_2"):
         if label in r:
             h, w = r[label], watched[label] or {}
+            if "refused" in h:
+                out[f"{label}_refused"] = h["refused"]
+                continue
             out.update({f"{label}_{k}": h.get(k) for k in ("predicted_step_um", "plain_step_um", "switched")})
             out.update({f"{label}_{k}": w.get(k) for k in ("switch_step_um", "first_step_um", "max_step_um",
                                                            "typical_step_um", "from", "to")})
