@@ -12,7 +12,7 @@
 - :mod:`rtc.client` - the Python client of a running daemon (:class:`~rtc.client.LoopClient`: every control
   command, telemetry subscription), what ``rtc ctl`` and scripts use;
 - :mod:`rtc.errors` (the base :class:`~rtc.errors.RtcError` and the daemon's errors), :mod:`rtc.paths` (where
-  the shipped configs and models are).
+  the shipped configs and models are), :mod:`rtc.procs` (child processes of the ``rtc`` command line).
 
 The daemon and the recorder never import the simulator, torch or matplotlib (``tests/test_import_graph.py``).
 """

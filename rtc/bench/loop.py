@@ -46,7 +46,8 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--warmup", type=int, default=1000, help="frames posted before the measurement of each case")
     p.add_argument("--rates", default="1000,2000", help="camera cadences, Hz (default 1000,2000)")
     p.add_argument("--engines", default="cnn,linear",
-                   help="shipped configs to run: cnn (small_cnn.toml), linear (small_linear.toml)")
+                   help="shipped configs to run: cnn (small_cnn.toml), linear (small_linear.toml), magaox-cnn "
+                   "(magaox_cnn.toml: 4 x 64 x 64 -> 1563 modes -> 50 x 50 DM), magaox-linear (magaox_linear.toml)")
     p.add_argument("--model", help="CNN ONNX file or export directory instead of small_cnn.toml's engine.path")
     p.add_argument("--json", type=Path, help="write the results (one object per case) to this file")
     p.add_argument("--png", type=Path, help="histogram PNG (default: next to --json, else out/bench_loop.png)")

@@ -33,7 +33,8 @@ from streams import CLOCK_ISIO
 __all__ = ["LoopCase", "SHIPPED", "WAIT_MODES", "DEFAULT_SPIN_US", "bench_overrides", "camera_frames", "fresh_dir",
            "load_loop", "run_case", "run_in_process", "spin_for", "stream_dir", "wait_mode_of"]
 
-SHIPPED = {"cnn": CONFIGS_DIR / "small_cnn.toml", "linear": CONFIGS_DIR / "small_linear.toml"}
+SHIPPED = {"cnn": CONFIGS_DIR / "small_cnn.toml", "linear": CONFIGS_DIR / "small_linear.toml",
+           "magaox-cnn": CONFIGS_DIR / "magaox_cnn.toml", "magaox-linear": CONFIGS_DIR / "magaox_linear.toml"}
 _clock_ns = time.clock_gettime_ns
 
 WAIT_MODES = ("semaphore", "spin", "poll")

@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from rtc.demo.procs import private_shm_dir, python_rtc, stop_process
+from rtc.procs import private_shm_dir, python_rtc, stop_process
 from rtc.paths import CONFIGS_DIR, MODELS_DIR, SOURCE_ROOT
 
 __all__ = ["Action", "OperatorCase", "SYSTEMS", "run_case"]

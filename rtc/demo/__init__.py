@@ -4,5 +4,5 @@
 - :mod:`~rtc.demo.run` one case (``rtc sim`` + ``rtc run`` [+ ``rtc record``] in a private stream directory)
   and the open-loop reference; :mod:`~rtc.demo.report` the table and ``summary.json``;
   :mod:`~rtc.demo.figures` the PSF and Strehl PNGs; :mod:`~rtc.demo.hil` replay a recorded case through a
-  fresh daemon and compare outputs; :mod:`~rtc.demo.procs` starting and stopping processes.
+  fresh daemon and compare outputs (processes started and stopped by :mod:`rtc.procs`).
 """

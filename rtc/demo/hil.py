@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rtc.demo.procs import private_shm_dir, stop_process
+from rtc.procs import private_shm_dir, stop_process
 
 __all__ = ["RECORDED_STREAMS", "recorder_command", "hil_check"]
 

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from rtc.demo.cases import Case, loop_overrides
-from rtc.demo.procs import private_shm_dir, python_rtc, stop_process, wait_for_file
+from rtc.procs import private_shm_dir, python_rtc, stop_process, wait_for_file
 from rtc.paths import SOURCE_ROOT
 
 __all__ = ["CaseResult", "run_case", "open_loop_reference", "default_settle", "LONG_EXPOSURE", "on_axis"]

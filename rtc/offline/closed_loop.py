@@ -565,8 +565,9 @@ def plot(rows: list[dict], path: str | Path, title: str) -> None:
     import matplotlib.pyplot as plt
 
     seeing = sorted({_conditions(r) for r in rows})
-    fig, axes = plt.subplots(1, len(seeing), figsize=(6.5 * len(seeing) + 2.5, 4.5), squeeze=False)
+    fig, axes = plt.subplots(1, len(seeing), figsize=(6.5 * len(seeing) + 0.5, 5.2), squeeze=False)
     colours, labels = COLOURS, LABELS
+    members = {r["system"] for r in rows} & {"cnn-unmod", "cnn-faint-unmod"}
     for ax, cond in zip(axes[0], seeing):
         for system in dict.fromkeys(r["system"] for r in rows):
             sub = sorted((r for r in rows if r["system"] == system and _conditions(r) == cond),
@@ -577,19 +578,21 @@ def plot(rows: list[dict], path: str | Path, title: str) -> None:
             ok = np.array([r["closes"] for r in sub], bool)
             c = colours.get(system, "k")
             # the pair runs one of its members at each point: a wide pale band under them, so both stay visible
-            style = {"lw": 6, "alpha": 0.25, "zorder": 1} if system == PAIR else {"lw": 1.2, "zorder": 2}
+            style = ({"lw": 6, "alpha": 0.25, "zorder": 1} if system == PAIR and members
+                     else {"lw": 1.2, "zorder": 2})
             ax.errorbar(m, s, yerr=e, color=c, capsize=3, label=labels.get(system, system), **style)
             if (~ok).any():
                 ax.plot(m[~ok], s[~ok], "o", mfc="white", mec=c, ms=7, label=f"{labels.get(system, system)}: "
                         "does not close")
         ax.set_xlabel("guide-star magnitude")
-        ax.set_ylabel(f"long-exposure Strehl at 1.6 µm\n(mean {error_bar_text(rows)})")
+        ax.set_ylabel(f"on-axis long-exposure Strehl at 1.6 µm\n(mean {error_bar_text(rows)})")
         ax.set_ylim(0, 1)
         ax.grid(alpha=0.3)
         ax.set_title(_conditions_text(*cond), fontsize=9)
-    axes[0][-1].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0)
+    handles, names = axes[0][-1].get_legend_handles_labels()
+    fig.legend(handles, names, fontsize=8, loc="lower center", ncol=2, frameon=False)  # below: hides no data
     fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.03 + 0.04 * ((len(names) + 1) // 2), 1, 1))
     fig.savefig(path, dpi=120)
     plt.close(fig)
 

@@ -67,7 +67,7 @@ class LoopProcs:
 
     def stop(self, role: str, timeout: float = 30.0) -> int:
         """SIGTERM a process and return its exit code (SIGKILL and -9 after ``timeout``)."""
-        from rtc.demo.procs import stop_process
+        from rtc.procs import stop_process
 
         p = self.procs.pop(role)
         code = stop_process(p, timeout)

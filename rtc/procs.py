@@ -1,7 +1,8 @@
-"""The processes of a demo run: the `rtc` command line, a private stream directory, waiting for and stopping.
+"""Child processes of the ``rtc`` command line: a private stream directory, waiting for and stopping them.
 
-Where it sits: under :mod:`rtc.demo.run` (the closed-loop cases) and :mod:`rtc.demo.hil` (the replay check),
-which both start ``rtc sim``, ``rtc run`` and ``rtc record`` as separate processes.
+Where it sits: under :mod:`rtc.demo.run` (the closed-loop cases), :mod:`rtc.demo.hil` (the replay check) and
+:mod:`rtc.bench.operator_case` (the operator's tools through the daemon), which start ``rtc sim``, ``rtc run``
+and ``rtc record`` as separate processes.
 """
 
 from __future__ import annotations
