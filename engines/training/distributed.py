@@ -20,7 +20,7 @@ from typing import Any, Sequence
 
 import torch
 
-__all__ = ["DistContext", "SINGLE", "init", "resolve_device", "share", "shutdown", "state_sha256"]
+__all__ = ["DistContext", "SINGLE", "init", "resolve_device", "share", "shutdown", "exit_rank", "state_sha256"]
 
 
 def share(n: int, rank: int, world: int) -> tuple[int, int]:
@@ -170,6 +170,22 @@ def shutdown(ctx: DistContext) -> None:
 
         if dist.is_initialized():
             dist.destroy_process_group()
+
+
+def exit_rank(ctx: DistContext, code: int) -> int:
+    """A torchrun rank ends here with ``os._exit`` once its work and output are done: the interpreter's own
+    teardown can destroy torch's communication threads still joinable and abort the process ("terminate called
+    without an active exception"), turning a finished run into a failed rank. A single process returns ``code``."""
+    if not ctx.enabled:
+        return code
+    import logging
+    import os
+    import sys
+
+    sys.stdout.flush()
+    sys.stderr.flush()
+    logging.shutdown()
+    os._exit(code)
 
 
 def state_sha256(module: torch.nn.Module) -> str:

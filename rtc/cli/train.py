@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
 import sys
 from typing import Any
 
@@ -62,7 +61,7 @@ def main(argv: list[str] | None = None, *, bench_factory: Any = None) -> int:
         print(f"rtc train: {exc}", file=sys.stderr)
         return 2
     from engines import EngineError
-    from engines.training.distributed import init, shutdown
+    from engines.training.distributed import exit_rank, init, shutdown
     from rtc.errors import RtcError
     from rtc.offline.ship import ship
     from rtc.offline.train import run_training
@@ -90,26 +89,15 @@ def main(argv: list[str] | None = None, *, bench_factory: Any = None) -> int:
     finally:
         shutdown(ctx)
     if not ctx.is_main:
-        return _rank_exit(ctx, 0)
+        return exit_rank(ctx, 0)
     brief = {"out_dir": summary["out_dir"], "data_hash": summary["data"]["hash"],
              "val_rel_rms_linear_only": summary["train"]["val_loss_initial"],
              "val_rel_rms_best": summary["train"]["best_val_loss"], "best_epoch": summary["train"]["best_epoch"],
              "export_errors": summary["export"]["errors"], "files": summary["export"]["files"],
              "world_size": summary["train"]["world_size"], "timings_s": summary["timings_s"]}
     print(json.dumps(brief, indent=1))
-    return _rank_exit(ctx, 0)
+    return exit_rank(ctx, 0)
 
-
-def _rank_exit(ctx, code: int) -> int:
-    """A torchrun rank ends here with ``os._exit`` once its work and output are done: the interpreter's own
-    teardown can destroy torch's communication threads still joinable and abort the process ("terminate called
-    without an active exception"), turning a finished run into a failed rank. A single process returns."""
-    if not ctx.enabled:
-        return code
-    sys.stdout.flush()
-    sys.stderr.flush()
-    logging.shutdown()
-    os._exit(code)
 
 
 if __name__ == "__main__":

@@ -17,7 +17,7 @@ import pytest
 import torch
 
 from engines.training import CnnReconstructor, TrainConfig, train
-from engines.training.distributed import SINGLE, init, share, shutdown, state_sha256
+from engines.training.distributed import SINGLE, exit_rank, init, share, shutdown, state_sha256
 from tests.engines.conftest import SHAPE, tiny_metadata
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -42,8 +42,10 @@ def _worker(data: Path, out: Path) -> None:
         s = train(model, data, CFG, out / "run", metadata=tiny_metadata(), dist=ctx, progress=sys.stderr)
         torch.save({"state_dict": model.state_dict(), "summary": s, "rank": ctx.rank,
                     "world": ctx.world_size}, out / f"rank{ctx.rank}.pt")
+        ctx.barrier()  # every rank done before any tears its gloo pairs down
     finally:
         shutdown(ctx)
+    exit_rank(ctx, 0)  # as `rtc train` ends a rank: no interpreter teardown of torch's threads
 
 
 @pytest.mark.parametrize("n, world", [(13, 2), (1, 2), (0, 3), (10, 3), (128, 1)])
