@@ -121,6 +121,10 @@ def _closed_loop_parser(sub) -> None:
     c.add_argument("--controlled", type=float, nargs="+", default=[1.0], metavar="F",
                    help="fractions of the modes controlled, tried for every system: the first F x n modes "
                    "(lowest spatial frequencies) keep their gain, the rest get 0 (default 1: all)")
+    c.add_argument("--mmse", type=float, nargs="+", default=[0.0], metavar="A",
+                   help="regularisations tried for the linear systems: an MMSE-style reconstructor assuming a "
+                   "noise-to-signal ratio A against the turbulence's modal variance (default 0: the shipped "
+                   "least-squares one)")
     c.add_argument("--frame-rates", type=float, nargs="+", default=[0.0], metavar="HZ",
                    help="WFS frame rates tried for every system (default 0: the sim config's); --frames and "
                    "--settle stay frame counts")
@@ -253,7 +257,8 @@ def _closed_loop(a: argparse.Namespace):
     cfg = SweepConfig(sim=a.sim, systems=split_systems(a.systems), magnitudes=tuple(a.magnitudes),
                       seeing=parse_seeing(a.seeing), seeds=seeds, gains=tuple(a.gains),
                       gains_at=parse_gains_at(a.gains_at), high_order_factors=tuple(a.ho_factors),
-                      controlled=tuple(a.controlled), frame_rates=tuple(a.frame_rates), frames=a.frames,
+                      controlled=tuple(a.controlled), frame_rates=tuple(a.frame_rates), mmse=tuple(a.mmse),
+                      frames=a.frames,
                       settle=a.settle, models_dir=a.models, tune_seeds=tuple(a.tune_seeds),
                       report_seeds=tuple(a.report_seeds), pairs=parse_pairs(a.pairs))
     return run_closed_loop(cfg, a.out, progress=not a.quiet, backend=_backend(a))

@@ -9,7 +9,8 @@
   pipeline;
 - ``rtc eval``: :mod:`~rtc.offline.evaluate` the open-loop dynamic range; :mod:`~rtc.offline.loopsim` one AO loop
   in simulated time, in this process (the core of the closed-loop evaluations); :mod:`~rtc.offline.closed_loop`
-  Strehl sweeps over magnitude, seeing and seed; :mod:`~rtc.offline.budget` the error budget and transfer
+  Strehl sweeps over magnitude, seeing and seed (:mod:`~rtc.offline.regularised` the MMSE-style linear
+  reconstructor they may give the linear systems); :mod:`~rtc.offline.budget` the error budget and transfer
   functions; :mod:`~rtc.offline.robustness` misregistration and NCPA, with :mod:`~rtc.offline.optical_gain`
   (optical gains by push-pull at the working point) and :mod:`~rtc.offline.og_tracking` (the same by modal
   dithering during the run); :mod:`~rtc.offline.geometry` the detector geometry's cost in noise;

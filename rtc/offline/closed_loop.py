@@ -104,6 +104,9 @@ class SweepConfig:
     """Per-mode gain factor on the upper half of the modes, tried for the linear + modulated baseline only."""
     controlled: tuple[float, ...] = (1.0,)
     """Fractions of the modes controlled (the first ones, lowest spatial frequencies), tried for every system."""
+    mmse: tuple[float, ...] = (0.0,)
+    """Regularisations tried for the linear systems (:mod:`rtc.offline.regularised`: the assumed noise-to-signal
+    ratio of an MMSE-style reconstructor; 0: the shipped least-squares one)."""
     frame_rates: tuple[float, ...] = (0.0,)
     """WFS frame rates (Hz) tried for every system; 0: the sim config's (``timing.frame_rate_hz``). ``frames`` and
     ``settle`` stay frame counts, so a slower loop runs longer in simulated time."""
@@ -172,6 +175,7 @@ class RunSpec:
     lwe_nm: float = 0.0
     controlled: float = 1.0
     frame_rate_hz: float = 0.0
+    mmse: float = 0.0
 
     @property
     def key(self) -> str:
@@ -179,8 +183,9 @@ class RunSpec:
         lwe = f"_l{self.lwe_nm:g}" if self.lwe_nm else ""
         cut = f"_c{self.controlled:g}" if self.controlled != 1.0 else ""
         rate = f"_f{self.frame_rate_hz:g}" if self.frame_rate_hz else ""
+        mmse = f"_a{self.mmse:g}" if self.mmse else ""
         return (f"{self.system}_m{self.magnitude:g}_r{self.r0_m:g}_w{self.wind_scale:g}{lwe}_s{self.seed}"
-                f"_g{self.gain:g}_h{self.ho_factor:g}{cut}{rate}")
+                f"_g{self.gain:g}_h{self.ho_factor:g}{cut}{rate}{mmse}")
 
 
 def _specs(cfg: SweepConfig, seeds: Sequence[int] | None = None) -> list[RunSpec]:
@@ -188,13 +193,14 @@ def _specs(cfg: SweepConfig, seeds: Sequence[int] | None = None) -> list[RunSpec
     out = []
     for system in cfg.systems:
         factors = cfg.high_order_factors if system == "linear-mod" else (1.0,)
+        alphas = cfg.mmse if system.startswith("linear") else (0.0,)
         for mag in cfg.magnitudes:
             for r0, wind, *lwe in cfg.seeing:
                 gains = dict(cfg.gains_at).get(mag, cfg.gains)
                 for seed in (cfg.tuning_seeds if seeds is None else seeds):
                     for gain in gains:
-                        out += [RunSpec(system, mag, r0, wind, seed, gain, h, lwe[0] if lwe else 0.0, c, f)
-                                for h in factors for c in cfg.controlled for f in cfg.frame_rates]
+                        out += [RunSpec(system, mag, r0, wind, seed, gain, h, lwe[0] if lwe else 0.0, c, f, a)
+                                for h in factors for c in cfg.controlled for f in cfg.frame_rates for a in alphas]
     return out
 
 
@@ -205,11 +211,18 @@ def system_path(system: str, sim: str, models_dir: str = "") -> Path:
     return (Path(models_dir) if models_dir else MODELS_DIR) / f"{Path(sim).stem}_{SYSTEMS[system][0]}"
 
 
-def load_system(system: str, sim: str, models_dir: str = "") -> Any:
-    """The engine of ``system`` for simulator config ``sim`` (shipped models unless ``models_dir``)."""
+def load_system(system: str, sim: str, models_dir: str = "", *, mmse: float = 0.0, bench: Any = None) -> Any:
+    """The engine of ``system`` for simulator config ``sim`` (shipped models unless ``models_dir``); a linear one
+    regularised by ``mmse`` (:func:`rtc.offline.regularised.regularised_engine`, its prior from ``bench``, the
+    file cached under ``$UPWFS_CACHE_DIR``)."""
     from engines import load_engine
 
     path = system_path(system, sim, models_dir)
+    if mmse:
+        from rtc.offline.regularised import regularised_engine
+        from sim_hw.modes import cache_dir
+
+        path = regularised_engine(path, bench, mmse, cache_dir() / "mmse")
     # fp32 pinned: a sweep must not depend on which file the loader finds faster on this machine today
     opts = {"threads": 1, "precision": "fp32"} if path.suffix == ".onnx" else {}
     return load_engine(path, provider="cpu", **opts)
@@ -270,7 +283,7 @@ def run_one(spec: RunSpec, cfg: SweepConfig) -> dict[str, Any]:
         overrides["timing"] = {"frame_rate_hz": spec.frame_rate_hz}
     bench = build_bench(load_sim_config(cfg.sim, overrides), spec.seed)
     system = pair_member(cfg.sim, spec.magnitude, bench, cfg.models_dir) if spec.system == PAIR else spec.system
-    engine = load_system(system, cfg.sim, cfg.models_dir)
+    engine = load_system(system, cfg.sim, cfg.models_dir, mmse=spec.mmse, bench=bench)
     n = engine.n_modes
     res = simulate(bench, SYSTEMS[system][1], engine_reconstructor(engine), n, gain=spec.gain, leak=cfg.leak,
                    gain_factors=modal_gain_factors(n, spec.ho_factor, spec.controlled), frames=cfg.frames,
@@ -284,9 +297,10 @@ def _point(r: dict) -> tuple:
     return (r["system"], r["magnitude"], r["r0_m"], r["wind_scale"], r.get("lwe_nm", 0.0))
 
 
-def _setting(r: dict) -> tuple[float, float, float, float]:
-    """(gain, high-order factor, controlled fraction, frame rate asked for) of a run record: what is tuned."""
-    return (r["gain"], r["ho_factor"], r.get("controlled", 1.0), r.get("frame_rate_hz", 0.0))
+def _setting(r: dict) -> tuple[float, float, float, float, float]:
+    """(gain, high-order factor, controlled fraction, frame rate asked for, regularisation) of a run record: what
+    is tuned."""
+    return (r["gain"], r["ho_factor"], r.get("controlled", 1.0), r.get("frame_rate_hz", 0.0), r.get("mmse", 0.0))
 
 
 def choose_settings(runs: Iterable[dict], seeds: Iterable[int] | None = None) -> dict[tuple, tuple]:
@@ -302,8 +316,8 @@ def choose_settings(runs: Iterable[dict], seeds: Iterable[int] | None = None) ->
 
 def _report_specs(cfg: SweepConfig, chosen: dict[tuple, tuple]) -> list[RunSpec]:
     """Each point's chosen setting on every held-out seed."""
-    return [RunSpec(system, mag, r0, wind, seed, gain, ho, lwe, cut, rate)
-            for (system, mag, r0, wind, lwe), (gain, ho, cut, rate) in chosen.items() for seed in cfg.report_seeds]
+    return [RunSpec(system, mag, r0, wind, seed, gain, ho, lwe, cut, rate, a)
+            for (system, mag, r0, wind, lwe), (gain, ho, cut, rate, a) in chosen.items() for seed in cfg.report_seeds]
 
 
 def sweep(cfg: SweepConfig, out: str | Path, *, workers: int = 2, progress: bool = True,
@@ -390,7 +404,7 @@ def summarise(runs: list[dict], *, tune_seeds: Sequence[int] = (), report_seeds:
             reported.setdefault(p, []).append(r)
     rows = []
     for p in sorted(chosen):
-        (system, mag, r0, wind, lwe), (gain, ho, cut, rate) = p, chosen[p]
+        (system, mag, r0, wind, lwe), (gain, ho, cut, rate, mmse) = p, chosen[p]
         best = sorted({r["seed"]: r for r in reported.get(p, [])}.values(), key=lambda r: r["seed"])
         if not best:
             raise ValueError(f"no run of {system} at magnitude {mag:g} on the held-out seeds "
@@ -400,6 +414,7 @@ def summarise(runs: list[dict], *, tune_seeds: Sequence[int] = (), report_seeds:
         short = np.array([r["strehl_short_median"] for r in best])
         rows.append({"system": system, "magnitude": mag, "r0_m": r0, "wind_scale": wind, "gain": gain,
                      "ho_factor": ho, "controlled": cut, "frame_rate_hz": best[0].get("loop_rate_hz", rate),
+                     "mmse": mmse,
                      "seeds": n, "strehl_long_mean": round(mean, 4),
                      "strehl_long_std": round(float(le.std()), 4), "strehl_short_mean": round(float(short.mean()), 4),
                      "resid_rms_nm_mean": round(float(np.mean([r["resid_rms_nm_median"] for r in best])), 1),
@@ -505,7 +520,8 @@ def table(rows: list[dict], show_rate: bool | None = None) -> str:
         sub = [r for r in rows if _conditions(r) == cond]
         mags = sorted({r["magnitude"] for r in sub})
         lines.append(f"long-exposure Strehl, {_conditions_text(*cond)} (gain[, high-order factor][, c: "
-                     "fraction of modes controlled][, frame rate where several ran; none: the config's]; "
+                     "fraction of modes controlled][, a: MMSE regularisation][, frame rate where several ran; "
+                     "none: the config's]; "
                      "* = does not close)")
         lines.append(f"{'mag':>5} | " + " | ".join(f"{s:>{width}}" for s in systems))
         for m in mags:
@@ -517,6 +533,7 @@ def table(rows: list[dict], show_rate: bool | None = None) -> str:
                     continue
                 g = (f"g {r['gain']:g}" + (f",{r['ho_factor']:g}" if r["ho_factor"] != 1.0 else "")
                      + (f",c{r['controlled']:g}" if r.get("controlled", 1.0) != 1.0 else "")
+                     + (f",a{r['mmse']:g}" if r.get("mmse") else "")
                      + (f",{r['frame_rate_hz']:g}Hz" if show_rate and r.get("frame_rate_hz") else ""))
                 mark = "" if r["closes"] else "*"
                 se = _se(r)

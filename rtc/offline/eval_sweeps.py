@@ -87,14 +87,17 @@ def closed_loop_title(cfg: SweepConfig) -> str:
     rates = rates_text(cfg.frame_rates)
     best = ["loop gain"] + ([f"frame rate ({rates})"] if len(cfg.frame_rates) > 1 else []) + (
         [f"fraction of modes controlled ({', '.join(f'{c:g}' for c in cfg.controlled)})"]
-        if len(cfg.controlled) > 1 else [])
+        if len(cfg.controlled) > 1 else []) + (
+        [f"high-order factor (linear + modulated: {', '.join(f'{h:g}' for h in cfg.high_order_factors)})"]
+        if len(cfg.high_order_factors) > 1 and "linear-mod" in cfg.systems else []) + (
+        [f"MMSE regularisation (linear: {', '.join(f'{a:g}' for a in cfg.mmse)})"] if len(cfg.mmse) > 1 else [])
     return (f"Closed loop, {cfg.sim} config, lockstep"
             + (f" at {rates}" if len(cfg.frame_rates) == 1 else "")
             + f", {cfg.frames} frames ({cfg.settle} settling)"
             + (f"\nsettings tuned on seeds {seeds_text(cfg.tune_seeds)}, reported on {len(cfg.report_seeds)} "
                f"held-out seeds {seeds_text(cfg.report_seeds)}" if cfg.held_out
                else f", seeds {', '.join(map(str, cfg.seeds))}")
-            + f"\nbest per point of: {'; '.join(best)}")
+            + "\nbest per point of: " + ("; " if len("; ".join(best)) < 80 else ";\n").join(best))
 
 
 def run_closed_loop(cfg: SweepConfig, out: str | Path, *, workers: int = 2, progress: bool = True,

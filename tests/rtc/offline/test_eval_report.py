@@ -90,7 +90,9 @@ def test_titles_say_what_ran():
 
     one = closed_loop_title(SweepConfig(sim="small", frames=100, settle=20, seeds=(1, 2)))
     assert one == ("Closed loop, small config, lockstep at the config's rate, 100 frames (20 settling), seeds 1, 2\n"
-                   "best per point of: loop gain")
+                   "best per point of: loop gain; high-order factor (linear + modulated: 1, 1.5)")
+    assert "MMSE regularisation (linear: 0, 0.1)" in closed_loop_title(SweepConfig(mmse=(0.0, 0.1)))
+    assert "high-order" not in closed_loop_title(SweepConfig(systems=("cnn-unmod",)))
     two = closed_loop_title(SweepConfig(frame_rates=(0.0, 1000.0), controlled=(1.0, 0.5)))
     assert "lockstep," in two and "frame rate (the config's rate, 1000 Hz)" in two
     assert "fraction of modes controlled (1, 0.5)" in two
