@@ -331,12 +331,13 @@ def _handover_lines(report: list[dict], out: list[dict]) -> list[str]:
             if refused:
                 lines.append(f"{label:<30} {switch:>14} refused in {len(refused)} of {len(sel)}: {refused[0][:90]}")
                 out.append({"group": "handover", "system": "cnn", "condition": f"{label}: {switch}",
-                            "seeds": len(sel), "figures": f"refused: {refused[0]}"})
+                            "off": "the loop's own step", "on": "the switch's step", "seeds": len(sel),
+                            "figures": f"refused: {refused[0]}"})
                 continue
             lines.append(f"{label:<30} {switch:>14} {row['switch_step_um']:>9.4f} {row['predicted_step_um']:>10.4f} "
                          f"{row['typical_step_um']:>8.4f} {row['strehl_long']:>7.4f} {len(sel):>3}")
             out.append({"group": "handover", "system": "cnn", "condition": f"{label}: {switch}", "seeds": len(sel),
-                        **row, "figures": f"switch step {row['switch_step_um']:.4f} um (predicted "
+                        "off": "the loop's own step", "on": "the switch's step", **row, "figures": f"switch step {row['switch_step_um']:.4f} um (predicted "
                                           f"{row['predicted_step_um']:.4f}), the loop's typical step "
                                           f"{row['typical_step_um']:.4f} um"})
     return lines
