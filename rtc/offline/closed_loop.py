@@ -573,9 +573,23 @@ def pairs_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def plot(rows: list[dict], path: str | Path, title: str) -> None:
+def photons_per_subaperture(sim: str) -> Callable[[float], float]:
+    """magnitude -> detected photons per WFS subaperture and frame on the bench of ``sim`` (all four pupils' light
+    over the subapertures of one pupil image: the count the pyramid literature quotes)."""
+    from sim_hw import build_bench, load_sim_config
+
+    bench = build_bench(load_sim_config(sim))
+    w = bench.cfg.wfs
+    d_px = w.pupil_box_px - 2 * w.pupil_margin_px              # pupil diameter on the detector, px
+    n_sub = float(bench.mask.mean()) * d_px ** 2                # its illuminated pixels
+    return lambda m: bench.photons_per_frame(m) / n_sub
+
+
+def plot(rows: list[dict], path: str | Path, title: str,
+         photons: Callable[[float], float] | None = None) -> None:
     """PNG: long-exposure Strehl against magnitude, error bars the standard error over the reported seeds (the
-    axis says over how many), open markers where a loop fails."""
+    axis says over how many), open markers where a loop fails; with ``photons`` (:func:`photons_per_subaperture`)
+    a top axis in photons per subaperture and frame."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -606,6 +620,11 @@ def plot(rows: list[dict], path: str | Path, title: str) -> None:
         ax.set_ylim(0, 1)
         ax.grid(alpha=0.3)
         ax.set_title(_conditions_text(*cond), fontsize=9)
+        if photons is not None:
+            mags = sorted({r["magnitude"] for r in rows})
+            top = ax.secondary_xaxis("top")
+            top.set_xticks(mags, [f"{photons(m):.3g}" for m in mags], fontsize=8)
+            top.set_xlabel("photons per subaperture and frame", fontsize=8)
     handles, names = axes[0][-1].get_legend_handles_labels()
     fig.legend(handles, names, fontsize=8, loc="lower center", ncol=2, frameon=False)  # below: hides no data
     fig.suptitle(title, fontsize=10)

@@ -110,6 +110,7 @@ def run_closed_loop(cfg: SweepConfig, out: str | Path, *, workers: int = 2, prog
     from rtc.offline.closed_loop import (
         default_pairs,
         petal_table,
+        photons_per_subaperture,
         plot,
         plot_petals,
         summarise,
@@ -127,7 +128,8 @@ def run_closed_loop(cfg: SweepConfig, out: str | Path, *, workers: int = 2, prog
     title = closed_loop_title(cfg)
     petals = any("petal_rms_nm_mean" in r for r in rows)
     text = table(rows, show_rate=len(cfg.frame_rates) > 1) + (f"\n{petal_table(rows)}" if petals else "")
-    figures = [Figure(out / "strehl_vs_magnitude.png", lambda p: plot(rows, p, title))]
+    figures = [Figure(out / "strehl_vs_magnitude.png",
+                      lambda p: plot(rows, p, title, photons=photons_per_subaperture(cfg.sim)))]
     if petals:
         figures.append(Figure(out / "petals.png", lambda p: plot_petals(rows, p, title + ", ELT-toy petals")))
     return EvalReport(text, rows, out / "closed_loop.json", tuple(figures))
