@@ -179,6 +179,18 @@ def _timeout_ms(timeout: float) -> int:
 
 
 # ---------------------------------------------------------------------------------------------------- client
+def _model_check_fields(reference, atol, warmup) -> dict:
+    """The request fields of a model's check before it runs (``swap`` and ``shadow load``): those given."""
+    fields: dict = {}
+    if reference is not None:
+        fields["reference"] = os.fspath(reference)
+    if atol is not None:
+        fields["atol"] = float(atol)
+    if warmup is not None:
+        fields["warmup"] = int(warmup)
+    return fields
+
+
 class LoopClient:
     """A connection to one daemon's control socket (and the address of its telemetry socket).
 
@@ -460,13 +472,7 @@ class LoopClient:
             No reply in time. The swap goes on in the daemon: ``status()["swap_pending"]`` names it until it is
             done, then ``status()["engine"]`` tells whether it switched.
         """
-        fields: dict = {"path": os.fspath(path)}
-        if reference is not None:
-            fields["reference"] = os.fspath(reference)
-        if atol is not None:
-            fields["atol"] = float(atol)
-        if warmup is not None:
-            fields["warmup"] = int(warmup)
+        fields: dict = {"path": os.fspath(path), **_model_check_fields(reference, atol, warmup)}
         return self.call("swap", timeout=self.swap_timeout if timeout is None else timeout, **fields)
 
     # ------------------------------------------------------------------ the operator's tools
@@ -536,15 +542,8 @@ class LoopClient:
         SwapRefused
             The model could not be loaded or failed a check (load).
         """
-        fields: dict = {"action": action}
-        if path is not None:
-            fields["path"] = os.fspath(path)
-        if reference is not None:
-            fields["reference"] = os.fspath(reference)
-        if atol is not None:
-            fields["atol"] = float(atol)
-        if warmup is not None:
-            fields["warmup"] = int(warmup)
+        fields: dict = {"action": action, **({} if path is None else {"path": os.fspath(path)}),
+                        **_model_check_fields(reference, atol, warmup)}
         slow = action == "load"
         return self.call("shadow", timeout=(self.swap_timeout if slow else None) if timeout is None else timeout,
                          **fields)

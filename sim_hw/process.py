@@ -115,7 +115,6 @@ class SimProcess:
         self.wait_reader_s = wait_reader_s
         self.wait_readers = max(1, int(wait_readers))
         self.settle = max(0, int(settle))
-        self.seed = cfg.seed if seed is None else int(seed)
         self.stop_requested = False
         self._streams: list[Stream] = []
 
@@ -261,7 +260,7 @@ class SimProcess:
         from dataclasses import asdict
 
         c = self.cfg
-        out = {"config": c.name, "seed": self.seed, "sensor": "modulated" if self.modulated else "unmodulated",
+        out = {"config": c.name, "seed": self.bench.seed, "sensor": "modulated" if self.modulated else "unmodulated",
                "magnitude": c.photons.magnitude, "r0_m": c.atmosphere.r0_m,
                "wind_speeds_m_s": list(c.atmosphere.wind_speeds_m_s), "frame_rate_hz": c.timing.frame_rate_hz,
                "ncpa_nm": c.science.ncpa_nm, "dm_shift_act": list(c.misregistration.dm_shift_act),

@@ -217,11 +217,12 @@ def run_budget(sim: str, out: str | Path, *, systems: str | Iterable[str] = "cnn
     if predictor and settle - 100 < 200:
         check_arguments(["--predictor fits on the frames before --settle - 100: give --settle >= 300"])
 
+    n_layers = len(load_sim_config(sim).atmosphere.wind_speeds_m_s)
+
     def bench_factory(rate: float):
         def factory(noiseless: bool):
             over = bench_overrides(magnitude, noiseless, rate)
             if wind_m_s:
-                n_layers = len(load_sim_config(sim).atmosphere.wind_speeds_m_s)
                 over.setdefault("atmosphere", {})["wind_speeds_m_s"] = [float(wind_m_s)] * n_layers
             return build_bench(load_sim_config(sim, over), seed)
         return factory

@@ -206,10 +206,6 @@ def _tool_request(data: dict) -> dict | None:
             "fit": {k: np.asarray(v, np.float64) if isinstance(v, list) else v for k, v in fit.items()}}
 
 
-def _tool_text(req: dict) -> str:
-    return f"{req['cmd']} {req['action']}"
-
-
 def _changes(rec: RecordedState, p: Plan) -> None:
     """Control changes during the recording, placed by the daemon's frame count at the recording start."""
     todo = []
@@ -227,7 +223,7 @@ def _changes(rec: RecordedState, p: Plan) -> None:
                 p.refusals.append(f"the {data['kind']} event at daemon frame {frame} does not say what it set (a "
                                   "daemon that did not record its fits): the replay cannot re-apply it")
                 continue
-            todo.append((frame, req, _tool_text(req)))
+            todo.append((frame, req, f"{req['cmd']} {req['action']}"))
         elif topic == "event" and data.get("kind") in ("swap", "trip", "fallback", "handover"):
             p.refusals.append(f"the recording has a {data['kind']} at daemon frame {frame} "
                               f"({data.get('engine') or data.get('reason') or ''}): a replay cannot re-create it; "

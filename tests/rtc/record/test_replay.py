@@ -39,6 +39,16 @@ def _seen(rec: Recorder, counts: list[int], timeout: float = 10.0) -> None:
         time.sleep(0.0002)
 
 
+def _one_frame_session(uid: str, out) -> Stream:
+    """A new stream ``<uid>s`` with one frame recorded into the session ``out``; returns the stream."""
+    src = Stream.create(f"{uid}s", SHAPE, np.float32)
+    rec = Recorder(RecorderConfig(streams=(src.name,), out=str(out))).start()
+    src.write(_frames(1)[0])
+    _seen(rec, [1])
+    rec.stop()
+    return src
+
+
 class _RecorderWaiter:
     """A lockstep consumer for the replayer: done with a frame once the recorder has received it."""
 
@@ -253,12 +263,7 @@ def test_outputs_caught_up_from_a_circular_buffer_find_their_input_by_atime():
 
 
 def test_replay_refuses_to_replace_a_live_stream_of_another_shape(shm, uid, tmp_path):
-    src = Stream.create(f"{uid}s", SHAPE, np.float32)
-    rec = Recorder(RecorderConfig(streams=(src.name,), out=str(tmp_path / "a"))).start()
-    src.write(_frames(1)[0])
-    while rec.recorders[0].seen < 1:
-        time.sleep(0.001)
-    rec.stop()
+    src = _one_frame_session(uid, tmp_path / "a")
     other = Stream.create(f"{uid}other", (3,), np.int16)
     sess = Session(tmp_path / "a")
     with pytest.raises(ReplayError, match=f"{uid}other.*exists as.*--replace"):
@@ -310,12 +315,7 @@ def test_replay_into_a_stream_a_live_process_writes_says_to_stop_it_first(shm, u
     import subprocess
     import sys
 
-    src = Stream.create(f"{uid}s", SHAPE, np.float32)
-    rec = Recorder(RecorderConfig(streams=(src.name,), out=str(tmp_path / "a"))).start()
-    src.write(_frames(1)[0])
-    while rec.recorders[0].seen < 1:
-        time.sleep(0.001)
-    rec.stop()
+    src = _one_frame_session(uid, tmp_path / "a")
     src.close()
     code = (f"import time, numpy as np; from streams import Stream; s = Stream.open({src.name!r})\n"
             f"s.write(np.zeros({SHAPE!r}, np.float32)); print('ready', flush=True); time.sleep(30)")

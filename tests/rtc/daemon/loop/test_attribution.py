@@ -76,8 +76,9 @@ def test_a_frame_delayed_by_a_preempting_process_on_its_cpu_is_the_machines():
     assert a.late["loop"] == 0 and a.reasons.get("preempted", 0) + a.reasons.get("cpu_share", 0) == 3
 
 
-def test_the_rules_in_order_on_measured_counters(monkeypatch):
-    """preempted > cpu share > late wake > overrun, and missed frames go to the late frame that caused them."""
+def _counted(monkeypatch) -> tuple[dict, MissAttribution]:
+    """An attribution reading a fake thread CPU clock and involuntary-switch count, ``clock["cpu"]`` and
+    ``clock["csw"]``, at a 1000 ns period."""
     clock = {"cpu": 0, "csw": 0}
 
     class Usage:
@@ -88,6 +89,12 @@ def test_the_rules_in_order_on_measured_counters(monkeypatch):
     monkeypatch.setattr(at, "_thread_ns", lambda: clock["cpu"])
     monkeypatch.setattr(at, "_getrusage", lambda who: Usage())
     a = MissAttribution(period_ns=1000)
+    return clock, a
+
+
+def test_the_rules_in_order_on_measured_counters(monkeypatch):
+    """preempted > cpu share > late wake > overrun, and missed frames go to the late frame that caused them."""
+    clock, a = _counted(monkeypatch)
 
     def frame(k, wake, busy, cpu, csw, missed=0):
         a.frame_start()
@@ -130,16 +137,7 @@ def test_the_loop_attributes_its_late_frames_in_stats_and_status(running, kit):
 
 
 def test_frames_missed_while_the_loop_waited_are_the_machines_unless_the_loop_worked_between(monkeypatch):
-    clock = {"cpu": 0, "csw": 0}
-
-    class Usage:
-        @property
-        def ru_nivcsw(self):
-            return clock["csw"]
-
-    monkeypatch.setattr(at, "_thread_ns", lambda: clock["cpu"])
-    monkeypatch.setattr(at, "_getrusage", lambda who: Usage())
-    a = MissAttribution(period_ns=1000)
+    clock, a = _counted(monkeypatch)
     a.frame_start(10_000)
     clock["cpu"] += 100 + 200  # 100 ns of CPU in the 3000 ns gap, then the frame's 200 ns
     assert a.frame_end(1, 50, 200, missed=2, t_wake_ns=13_000) is None  # in time itself
